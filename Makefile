@@ -1,0 +1,37 @@
+# AINS top-level make targets. Every target sets up what it needs from a fresh clone.
+PYTHON   ?= python3
+VENV     := .venv
+PY       := $(VENV)/bin/python
+STAMP    := $(VENV)/.installed
+
+.PHONY: all setup deps mcu test bench sim clean
+
+all: test
+
+# Debian packages the C builds and the test tiers need (installed only when missing, only as root).
+deps:
+	@bash tools/install_deps.sh
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	@touch $@
+
+setup: deps $(STAMP) mcu
+
+mcu: deps
+	$(MAKE) -C mcu all
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup
+	$(PY) -m bench
+
+sim: $(STAMP)
+	$(MAKE) -C mcu host
+	$(PY) -m tests.hil_sim run --report build/sim/report.json --plot build/sim/run.png
+
+clean:
+	rm -rf build mcu/build

@@ -1,0 +1,53 @@
+"""`make bench`: run every bench module in one process, side by side, and write build/bench.json.
+
+Each module `bench/<name>.py` has `measure() -> dict[str, float | int | str]`. Figures are merged
+into one JSON object; a module that cannot run on this machine reports why under `<name>_error`
+instead of a figure, so a missing figure is never silent.
+"""
+import importlib
+import json
+import pkgutil
+import sys
+import time
+import traceback
+from pathlib import Path
+
+import bench
+
+OUT = Path("build/bench.json")
+
+
+def main() -> int:
+    figures: dict[str, object] = {"bench_started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    only = set(sys.argv[1:])
+    names = sorted(m.name for m in pkgutil.iter_modules(bench.__path__) if not m.name.startswith("_"))
+    failed = 0
+    for name in names:
+        if only and name not in only:
+            continue
+        print(f"bench: {name} ...", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        try:
+            figures.update(importlib.import_module(f"bench.{name}").measure())
+        except Exception as exc:  # one failing area must not hide the others' figures
+            traceback.print_exc()
+            figures[f"{name}_error"] = f"{type(exc).__name__}: {exc}"
+            failed += 1
+        print(f"bench: {name} done in {time.monotonic() - t0:.1f} s", file=sys.stderr, flush=True)
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    if only and OUT.exists():  # a partial run updates the figures it measured
+        old = json.loads(OUT.read_text())
+        old.update(figures)
+        figures = old
+    OUT.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n")
+    width = max(len(k) for k in figures)
+    for key in sorted(figures):
+        value = figures[key]
+        text = f"{value:.4g}" if isinstance(value, float) else str(value)
+        print(f"{key:<{width}}  {text}")
+    print(f"wrote {OUT}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
