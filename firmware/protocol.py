@@ -226,21 +226,27 @@ def cobs_encode_into(dst: bytearray, src) -> int:
     code_pos = 0
     out = 1
     code = 1
+    full = False                  # the last block was a full 254-byte one (code 0xFF)
     for b in src:
         if b == 0:
             dst[code_pos] = code
             code_pos = out
             out += 1
             code = 1
+            full = False
         else:
             dst[out] = b
             out += 1
             code += 1
+            full = False
             if code == 0xFF:
                 dst[code_pos] = code
                 code_pos = out
                 out += 1
                 code = 1
+                full = True
+    if full:                      # data ended right after a full block: no trailing code byte
+        return out - 1
     dst[code_pos] = code
     return out
 

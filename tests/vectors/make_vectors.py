@@ -27,19 +27,16 @@ def crc(data: bytes) -> int:
 
 
 def cobs(data: bytes) -> list[int]:
-    """Textbook COBS: split at zeros (and every 254 non-zero bytes)."""
+    """Textbook COBS (Wikipedia's examples): runs of at most 254, no code after a final full block."""
     out: list[int] = []
-    block: list[int] = []
-    for b in data:
-        if b == 0:
-            out += [len(block) + 1] + block
-            block = []
-        else:
-            block.append(b)
-            if len(block) == 254:
-                out += [255] + block
-                block = []
-    out += [len(block) + 1] + block
+    segs = (bytes(data) + b"\x00").split(b"\x00")[:-1]
+    for i, seg in enumerate(segs):
+        while len(seg) >= 254:
+            out += [255] + list(seg[:254])
+            seg = seg[254:]
+            if not seg and i == len(segs) - 1:
+                return out
+        out += [len(seg) + 1] + list(seg)
     return out
 
 
