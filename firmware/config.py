@@ -147,6 +147,22 @@ class RealtimeConfig:
 
 
 @dataclass(frozen=True)
+class GcsConfig:
+    enabled: bool = field()
+    url: str = field()
+    baud: int = rng(1200, 4_000_000)
+    system_id: int = rng(1, 255)
+    component_id: int = rng(1, 255)
+    telemetry_hz: float = rng(0.1, 50.0)
+    required: bool = field()
+    timeout_s: float = rng(0.2, 60.0)
+    failsafe_action: str = choice("hold", "stop")
+    manual_timeout_s: float = rng(0.05, 10.0)
+    key_file: str = field()
+    param_file: str = field()
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig
     vision: VisionConfig
@@ -155,6 +171,7 @@ class Config:
     link: LinkConfig
     loop: LoopConfig
     realtime: RealtimeConfig
+    gcs: GcsConfig
     sources: tuple[str, ...] = ()   # the files this was loaded from, defaults first
 
     @property
