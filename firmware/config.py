@@ -79,6 +79,8 @@ class VisionConfig:
     roi: tuple[int, int, int, int] = rng(0, 4096, length=4)
     track: str = field()
     detect: tuple[str, ...] = field()
+    bands: int = rng(1, 64)
+    fast_step: int = rng(1, 16)
     colors: dict[str, ColorProfile] = field(metadata={"table_of": ColorProfile})
 
 

@@ -1,0 +1,177 @@
+"""Synthetic camera frames with known ground truth, for vision tests and benches.
+
+    scene = line_frame(offset=80, curvature=5e-4, noise=6, distractors=[speck((500, 60), 20)])
+    scene.frame            # BGR uint8 image
+    scene.cx, scene.cy     # ground truth: centroid of the line's pixels (full-frame, origin top-left)
+    scene.area             # the line's pixel count
+    scene.mask             # the line's pixels (255) as drawn, before blur / noise / lighting
+
+The line is drawn row by row: its centre at row y is
+    x(y) = width/2 + offset + tan(angle_deg)·u + curvature·u²,   u = (height − 1) − y  (rows up from the bottom)
+and its width tapers linearly from `line_width` at the bottom row to `top_width` at the top row,
+as perspective does. Degradations are applied in the order a camera would: lighting gradient,
+motion blur, sensor noise.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+# BGR colours that sit well inside the config's HSV profiles of the same name.
+COLORS: dict[str, tuple[int, int, int]] = {
+    "yellow": (0, 210, 230),
+    "blue": (200, 80, 20),
+    "red": (30, 30, 200),
+    "green": (40, 180, 40),
+}
+FLOOR = (115, 120, 125)   # a neutral grey floor (saturation ≈ 0.08: no profile matches it)
+
+
+def bgr(color: str | Sequence[int]) -> tuple[int, int, int]:
+    """A colour by profile name or as a BGR triple."""
+    if isinstance(color, str):
+        return COLORS[color]
+    b, g, r = color
+    return int(b), int(g), int(r)
+
+
+@dataclass
+class Scene:
+    """A synthetic frame and the ground truth of the line drawn in it."""
+    frame: np.ndarray
+    mask: np.ndarray
+    centre_x: np.ndarray = field(repr=False)   # x(y) of the line's centre for every row (NaN off-line)
+
+    @property
+    def area(self) -> int:
+        return int(np.count_nonzero(self.mask))
+
+    @property
+    def cx(self) -> float:
+        ys, xs = np.nonzero(self.mask)
+        return float(xs.mean()) if len(xs) else math.nan
+
+    @property
+    def cy(self) -> float:
+        ys, xs = np.nonzero(self.mask)
+        return float(ys.mean()) if len(ys) else math.nan
+
+    def band_truth(self, roi: tuple[int, int, int, int], n: int) -> np.ndarray:
+        """(x, y) centroid of the line's pixels in n bands of the ROI, bottom band first (NaN if none)."""
+        x, y, w, h = roi
+        edges = (np.arange(n + 1) * h) // n
+        out = np.full((n, 2), np.nan)
+        sub = self.mask[y:y + h, x:x + w]
+        for i in range(n):
+            top, bottom = edges[n - 1 - i], edges[n - i]
+            rows, cols = np.nonzero(sub[top:bottom])
+            if len(rows):
+                out[i] = cols.mean() + x, rows.mean() + top + y
+        return out
+
+
+def rect(center: tuple[float, float], size: tuple[float, float],
+         color: str | Sequence[int] = "yellow") -> dict:
+    """A filled rectangle distractor (centre x, y; width, height in pixels)."""
+    return {"kind": "rect", "center": center, "size": size, "color": color}
+
+
+def speck(center: tuple[float, float], radius: float, color: str | Sequence[int] = "yellow") -> dict:
+    """A filled disc distractor: same-coloured clutter, a reflection, a sticker."""
+    return {"kind": "circle", "center": center, "radius": radius, "color": color}
+
+
+def line_frame(width: int = 640, height: int = 480, *, color: str | Sequence[int] = "yellow",
+               line: bool = True, line_width: float = 40.0, top_width: float | None = None,
+               offset: float = 0.0, angle_deg: float = 0.0, curvature: float = 0.0,
+               y_top: int = 0, y_bottom: int | None = None,
+               floor: Sequence[int] = FLOOR, distractors: Sequence[dict] = (),
+               gradient: float = 0.0, gradient_axis: str = "x",
+               motion_blur: int = 0, motion_angle_deg: float = 90.0,
+               noise: float = 0.0, seed: int = 0) -> Scene:
+    """Draw a floor with one coloured line (or none, `line=False`) and optional degradations.
+
+    gradient        illumination falls linearly by this fraction across the frame (0.4 = 40 % darker
+                    at the far side), along `gradient_axis` "x" (left → right) or "y" (bottom → top)
+    motion_blur     length in pixels of a linear motion-blur kernel (0 = none) along
+                    `motion_angle_deg` (90 = vertical, the blur of driving forward)
+    noise           standard deviation of additive Gaussian sensor noise, in grey levels
+    """
+    frame = np.empty((height, width, 3), np.uint8)
+    frame[:] = np.asarray(floor, np.uint8)
+    mask = np.zeros((height, width), np.uint8)
+    centre = np.full(height, np.nan)
+    if line:
+        y_bottom = height - 1 if y_bottom is None else y_bottom
+        rows = np.arange(height)
+        u = (height - 1) - rows
+        centre_all = width / 2 + offset + math.tan(math.radians(angle_deg)) * u + curvature * u * u
+        top_w = line_width if top_width is None else top_width
+        widths = top_w + (line_width - top_w) * rows / max(1, height - 1)
+        on = (rows >= y_top) & (rows <= y_bottom)
+        cols = np.arange(width)[None, :] + 0.5         # pixel centres
+        left = (centre_all - widths / 2)[:, None]
+        right = (centre_all + widths / 2)[:, None]
+        mask[(cols >= left) & (cols < right) & on[:, None]] = 255
+        centre[on] = centre_all[on]
+        frame[mask > 0] = bgr(color)
+    for d in distractors:
+        c = tuple(int(round(v)) for v in d["center"])
+        colour = bgr(d.get("color", "yellow"))
+        if d["kind"] == "rect":
+            w, h = d["size"]
+            p0 = (int(round(c[0] - w / 2)), int(round(c[1] - h / 2)))
+            p1 = (p0[0] + int(w) - 1, p0[1] + int(h) - 1)
+            cv2.rectangle(frame, p0, p1, colour, cv2.FILLED)
+        elif d["kind"] == "circle":
+            cv2.circle(frame, c, int(round(d["radius"])), colour, cv2.FILLED)
+        else:
+            raise ValueError(f"unknown distractor kind {d['kind']!r}")
+    if gradient:
+        n = width if gradient_axis == "x" else height
+        ramp = 1.0 - gradient * np.linspace(0.0, 1.0, n)
+        gain = ramp[None, :, None] if gradient_axis == "x" else ramp[::-1][:, None, None]
+        frame = np.clip(frame * gain, 0, 255).astype(np.uint8)
+    if motion_blur and motion_blur > 1:
+        frame = cv2.filter2D(frame, -1, motion_kernel(motion_blur, motion_angle_deg),
+                             borderType=cv2.BORDER_REPLICATE)
+    if noise:
+        rng = np.random.default_rng(seed)
+        frame = np.clip(frame + rng.normal(0.0, noise, frame.shape), 0, 255).astype(np.uint8)
+    return Scene(frame=np.ascontiguousarray(frame), mask=mask, centre_x=centre)
+
+
+def motion_kernel(length: int, angle_deg: float) -> np.ndarray:
+    """A normalised linear blur kernel `length` pixels long at `angle_deg` (0 = horizontal)."""
+    k = np.zeros((length, length), np.float32)
+    c = (length - 1) / 2
+    dx, dy = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+    p0 = (int(round(c - dx * c)), int(round(c - dy * c)))
+    p1 = (int(round(c + dx * c)), int(round(c + dy * c)))
+    cv2.line(k, p0, p1, 1.0, 1)
+    return k / k.sum()
+
+
+def floor_to_pixel(points_m: np.ndarray, *, height_m: float, pitch_deg: float, hfov_deg: float,
+                   width: int = 640, image_height: int = 480) -> np.ndarray:
+    """Project floor points (x right, y forward from below the lens, metres) to pixels (pinhole)."""
+    f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    p = math.radians(pitch_deg)
+    pts = np.asarray(points_m, float).reshape(-1, 2)
+    x, y = pts[:, 0], pts[:, 1]
+    # camera frame: z along the optical axis (pitched down), v down in the image
+    z = y * math.cos(p) + height_m * math.sin(p)
+    v = -y * math.sin(p) + height_m * math.cos(p)
+    return np.stack([width / 2 + f * x / z, image_height / 2 + f * v / z], axis=1)
+
+
+def pixel_to_floor_y(row: float, *, height_m: float, pitch_deg: float, hfov_deg: float,
+                     width: int = 640, image_height: int = 480) -> float:
+    """Forward floor distance (metres) seen at image row `row` on the centre column."""
+    f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    below = math.radians(pitch_deg) + math.atan((row - image_height / 2) / f)
+    return height_m / math.tan(below)
