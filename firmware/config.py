@@ -165,6 +165,21 @@ class GcsConfig:
 
 
 @dataclass(frozen=True)
+class ControlConfig:
+    lookahead_m: float = rng(0.05, 5.0)
+    lookahead_per_m_s: float = rng(0.0, 2.0)
+    lat_acc_m_s2: float = rng(0.1, 20.0)
+    latency_s: float = rng(0.0, 1.0)
+    speed_rise_m_s2: float = rng(0.01, 50.0)
+    regions_angle_deg: float = rng(0.1, 60.0)
+    regions_centre_frac: float = rng(0.01, 0.99)
+    donkey_band: tuple[float, float] = ordered(0.0, 1.0)
+    donkey_kp: float = rng(0.0, 1000.0)
+    donkey_ki: float = rng(0.0, 1000.0)
+    donkey_kd: float = rng(0.0, 1000.0)
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig
     vision: VisionConfig
@@ -174,6 +189,7 @@ class Config:
     loop: LoopConfig
     realtime: RealtimeConfig
     gcs: GcsConfig
+    control: ControlConfig
     sources: tuple[str, ...] = ()   # the files this was loaded from, defaults first
 
     @property
