@@ -1,0 +1,94 @@
+# AINS MCU motor program. Portable core + one board file per target; every build -Wall -Wextra -Werror.
+#   make host        gcc -O2                       -> build/host/motor_ctrl
+#   make host-asan   gcc ASan/UBSan                 -> build/host-asan/motor_ctrl
+#   make stm32f405   arm-none-eabi-gcc (Cortex-M4F) -> build/stm32f405/motor_ctrl.{elf,bin,hex,map}
+#   make lib         core as a shared library for the ctypes tests -> build/lib/libmc_core.so
+#   make tools       frame vector checker + parser bench (plain and ASan) -> build/tools/
+#   make fuzz        clang libFuzzer over decoder + command handler -> build/fuzz/fuzz_frames
+#   make all         host host-asan stm32f405 lib tools
+# Build id: the first 32 bits of SHA-256 over the sources of the image (core + board file), so the
+# same sources give the same id; written as hex to build/<board>/build_id.txt and compiled in.
+
+CC        ?= gcc
+CLANG     ?= clang
+CROSS     ?= arm-none-eabi-
+WARN      := -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes -Wmissing-prototypes -std=c11
+CORE      := motor_ctrl.c protocol.c control.c params.c
+HDRS      := motor_ctrl.h protocol.h control.h params.h hal.h
+B         := build
+
+id_of = $(shell cat $(1) | sha256sum | cut -c1-8)
+
+HOST_SRC  := $(CORE) board/host.c
+HOST_ID   := $(call id_of,$(HOST_SRC) $(HDRS))
+STM_SRC   := $(CORE) board/stm32f405.c board/stm32f405_startup.c
+STM_ID    := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h)
+
+.PHONY: all host host-asan stm32f405 lib tools fuzz clean check-cross
+
+all: host host-asan stm32f405 lib tools
+
+host: $(B)/host/motor_ctrl $(B)/host/build_id.txt
+host-asan: $(B)/host-asan/motor_ctrl $(B)/host-asan/build_id.txt
+stm32f405: check-cross $(B)/stm32f405/motor_ctrl.elf $(B)/stm32f405/build_id.txt
+lib: $(B)/lib/libmc_core.so
+tools: $(B)/tools/frametool $(B)/tools/frametool-asan
+fuzz: $(B)/fuzz/fuzz_frames
+
+HOST_CFLAGS := $(WARN) -D_GNU_SOURCE -DBUILD_ID=0x$(HOST_ID)u
+ASAN_FLAGS  := -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined -fno-sanitize-recover=all
+
+$(B)/host/motor_ctrl: $(HOST_SRC) $(HDRS) Makefile
+	@mkdir -p $(@D)
+	$(CC) $(HOST_CFLAGS) -O2 -o $@ $(HOST_SRC) -lm
+
+$(B)/host-asan/motor_ctrl: $(HOST_SRC) $(HDRS) Makefile
+	@mkdir -p $(@D)
+	$(CC) $(HOST_CFLAGS) $(ASAN_FLAGS) -o $@ $(HOST_SRC) -lm
+
+$(B)/host/build_id.txt $(B)/host-asan/build_id.txt: $(HOST_SRC) $(HDRS) Makefile
+	@mkdir -p $(@D)
+	@echo $(HOST_ID) > $@
+
+$(B)/lib/libmc_core.so: $(CORE) board/testlib.c $(HDRS) Makefile
+	@mkdir -p $(@D)
+	$(CC) $(WARN) -Wno-missing-prototypes -O1 -g -fPIC -shared -DBUILD_ID=0x$(HOST_ID)u -o $@ $(CORE) board/testlib.c -lm
+
+$(B)/tools/frametool: tests/frametool.c protocol.c protocol.h Makefile
+	@mkdir -p $(@D)
+	$(CC) $(WARN) -O2 -o $@ tests/frametool.c protocol.c
+
+$(B)/tools/frametool-asan: tests/frametool.c protocol.c protocol.h Makefile
+	@mkdir -p $(@D)
+	$(CC) $(WARN) $(ASAN_FLAGS) -o $@ tests/frametool.c protocol.c
+
+$(B)/fuzz/fuzz_frames: fuzz/fuzz_frames.c $(CORE) board/testlib.c $(HDRS) Makefile
+	@mkdir -p $(@D)
+	$(CLANG) $(WARN) -Wno-missing-prototypes -O1 -g -fsanitize=fuzzer,address,undefined \
+	    -fno-sanitize-recover=all -o $@ fuzz/fuzz_frames.c $(CORE) board/testlib.c -lm
+
+# ---- STM32F405 -------------------------------------------------------------------------------
+ARCH     := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16
+STM_CFLAGS := $(ARCH) $(WARN) -Os -g -ffunction-sections -fdata-sections -ffreestanding \
+              -fno-common -DBUILD_ID=0x$(STM_ID)u
+STM_LDFLAGS := $(ARCH) -T board/stm32f405.ld -nostartfiles --specs=nano.specs --specs=nosys.specs \
+               -Wl,--gc-sections -Wl,-Map=$(B)/stm32f405/motor_ctrl.map -Wl,--print-memory-usage
+
+check-cross:
+	@command -v $(CROSS)gcc >/dev/null 2>&1 || { \
+	    echo "mcu: $(CROSS)gcc not found: install the ARM toolchain (Debian: apt-get install" \
+	         "gcc-arm-none-eabi libnewlib-arm-none-eabi, or run 'make deps' at the top level)" >&2; exit 1; }
+
+$(B)/stm32f405/motor_ctrl.elf: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile
+	@mkdir -p $(@D)
+	$(CROSS)gcc $(STM_CFLAGS) $(STM_LDFLAGS) -o $@ $(STM_SRC) -lm
+	$(CROSS)objcopy -O binary $@ $(B)/stm32f405/motor_ctrl.bin
+	$(CROSS)objcopy -O ihex $@ $(B)/stm32f405/motor_ctrl.hex
+	$(CROSS)size $@ | tee $(B)/stm32f405/size.txt
+
+$(B)/stm32f405/build_id.txt: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile
+	@mkdir -p $(@D)
+	@echo $(STM_ID) > $@
+
+clean:
+	rm -rf $(B)
