@@ -18,8 +18,8 @@ FRAMES = 300
 WARMUP = 30
 
 
-def _median_ms(fn, frames: list[np.ndarray], repeats: int) -> float:
-    """Median wall time of fn(frame) in ms over `repeats` calls cycling through `frames`."""
+def _times_ms(fn, frames: list[np.ndarray], repeats: int) -> np.ndarray:
+    """Wall time of fn(frame) in ms for `repeats` calls cycling through `frames`, after warm-up."""
     for i in range(WARMUP):
         fn(frames[i % len(frames)])
     times = np.empty(repeats)
@@ -28,7 +28,7 @@ def _median_ms(fn, frames: list[np.ndarray], repeats: int) -> float:
         t0 = time.perf_counter_ns()
         fn(frame)
         times[i] = time.perf_counter_ns() - t0
-    return float(np.median(times)) / 1e6
+    return times / 1e6
 
 
 def scenes() -> list[np.ndarray]:
@@ -65,15 +65,16 @@ def measure() -> dict[str, float | int]:
         frames = scenes()
         paper = LineDetector(cfg, mode="paper")
         fast = LineDetector(cfg, mode="fast")
-        # Interleave the two so machine noise hits both alike.
-        paper_ms = fast_ms = 0.0
-        p, f = [], []
-        for _ in range(3):
-            p.append(_median_ms(paper.detect, frames, FRAMES // 3 + 1))
-            f.append(_median_ms(fast.detect, frames, FRAMES // 3 + 1))
-        paper_ms, fast_ms = float(np.median(p)), float(np.median(f))
+        # Interleave the two in rounds so machine noise hits both alike; median over all frames.
+        rounds = 3
+        paper_t, fast_t = [], []
+        for _ in range(rounds):
+            paper_t.append(_times_ms(paper.detect, frames, FRAMES // rounds))
+            fast_t.append(_times_ms(fast.detect, frames, FRAMES // rounds))
+        paper_ms = float(np.median(np.concatenate(paper_t)))
+        fast_ms = float(np.median(np.concatenate(fast_t)))
         dst = np.empty_like(frames[0])
-        copy_ms = _median_ms(lambda fr: np.copyto(dst, fr), frames, FRAMES)
+        copy_ms = float(np.median(_times_ms(lambda fr: np.copyto(dst, fr), frames, FRAMES)))
         alloc = alloc_per_call(fast, frames[3])
     finally:
         cv2.setNumThreads(threads)

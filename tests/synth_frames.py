@@ -4,7 +4,8 @@
     scene.frame            # BGR uint8 image
     scene.cx, scene.cy     # ground truth: centroid of the line's pixels (full-frame, origin top-left)
     scene.area             # the line's pixel count
-    scene.mask             # the line's pixels (255) as drawn, before blur / noise / lighting
+    scene.mask             # the line's pixels (255): as drawn, or with motion blur where the
+                           # smeared line still covers at least half a pixel
 
 The line is drawn row by row: its centre at row y is
     x(y) = width/2 + offset + tan(angle_deg)·u + curvature·u²,   u = (height − 1) − y  (rows up from the bottom)
@@ -137,8 +138,11 @@ def line_frame(width: int = 640, height: int = 480, *, color: str | Sequence[int
         gain = ramp[None, :, None] if gradient_axis == "x" else ramp[::-1][:, None, None]
         frame = np.clip(frame * gain, 0, 255).astype(np.uint8)
     if motion_blur and motion_blur > 1:
-        frame = cv2.filter2D(frame, -1, motion_kernel(motion_blur, motion_angle_deg),
-                             borderType=cv2.BORDER_REPLICATE)
+        kernel = motion_kernel(motion_blur, motion_angle_deg)
+        frame = cv2.filter2D(frame, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        # The truth of a blurred line: where it still covers at least half of a pixel.
+        smeared = cv2.filter2D(mask, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+        mask = np.where(smeared >= 128, 255, 0).astype(np.uint8)
     if noise:
         rng = np.random.default_rng(seed)
         frame = np.clip(frame + rng.normal(0.0, noise, frame.shape), 0, 255).astype(np.uint8)
