@@ -139,6 +139,7 @@ class LoopConfig:
     line_lost_speed_factor: float = rng(0.0, 1.0)
     reacquire_frames: int = rng(1, 1000)
     status_period_s: float = rng(0.1, 3600.0)
+    spin_us: int = rng(0, 10000)
 
 
 @dataclass(frozen=True)
