@@ -1,0 +1,110 @@
+"""The simulated chip's end of the serial line: a pty master with optional wire timing and faults.
+
+Timing (`byte_time` seconds per byte): a byte from the host counts as received only once it could
+have crossed the wire, and a reply reaches the host only after its bytes could have been sent, so a
+transfer takes as long as on a real UART at that baud. Faults model a flaky line or a hung chip:
+bytes dropped at given indices of the received stream, or total silence after N received bytes.
+"""
+from __future__ import annotations
+
+import os
+import select
+import time
+from collections import deque
+
+
+class LinkClosed(Exception):
+    """The simulator is shutting down."""
+
+
+class BootLink:
+    def __init__(self, fd: int, byte_time: float = 0.0, drop_at: set[int] | None = None,
+                 stall_after: int | None = None) -> None:
+        self._fd = fd
+        self._byte_time = byte_time
+        self._drop_at = set(drop_at or ())
+        self._stall_after = stall_after
+        self._chunks: deque[list] = deque()  # [bytes, arrival_time] in order received
+        self._buffered = 0
+        self._rx_clock = 0.0  # when the last received byte finished arriving
+        self._tx_clock = 0.0  # when the last sent byte finished leaving
+        self.rx_count = 0     # bytes seen on the wire from the host (dropped ones included)
+        self.tx_count = 0
+        self.stalled = False
+
+    # -- receiving -------------------------------------------------------------------------
+    def _fill(self) -> None:
+        """Block until at least one more byte (after faults) is buffered."""
+        while True:
+            select.select([self._fd], [], [])
+            data = os.read(self._fd, 4096)
+            if not data:
+                continue
+            kept = self._apply_faults(data)
+            if not kept:
+                continue
+            now = time.monotonic()
+            self._rx_clock = max(self._rx_clock, now) + len(data) * self._byte_time
+            self._chunks.append([kept, self._rx_clock])
+            self._buffered += len(kept)
+            return
+
+    def _apply_faults(self, data: bytes) -> bytes:
+        start = self.rx_count
+        self.rx_count += len(data)
+        if self.stalled:
+            return b""
+        if self._stall_after is not None and self.rx_count > self._stall_after:
+            data = data[:max(0, self._stall_after - start)]
+            self.stalled = True  # a hung chip: everything after this is swallowed, nothing answers
+        if self._drop_at:
+            data = bytes(b for i, b in enumerate(data, start) if i not in self._drop_at)
+        return data
+
+    def read(self, n: int) -> bytes:
+        """Exactly n bytes from the host, returned once the last of them has crossed the wire."""
+        while self._buffered < n or self.stalled:
+            self._fill()
+        out = bytearray()
+        arrival = 0.0
+        while len(out) < n:
+            chunk = self._chunks[0]
+            take = n - len(out)
+            out += chunk[0][:take]
+            arrival = chunk[1]
+            if take >= len(chunk[0]):
+                self._chunks.popleft()
+            else:
+                chunk[0] = chunk[0][take:]
+        self._buffered -= n
+        self._wait_until(arrival)
+        return bytes(out)
+
+    def read_byte(self) -> int:
+        return self.read(1)[0]
+
+    def read_some(self) -> bytes:
+        """Whatever the host has sent (at least one byte)."""
+        if not self._buffered or self.stalled:
+            self._fill()
+            while self.stalled:
+                self._fill()
+        return self.read(self._buffered)
+
+    # -- sending ---------------------------------------------------------------------------
+    def write(self, data: bytes) -> None:
+        if self.stalled:
+            return
+        self._tx_clock = max(self._tx_clock, time.monotonic()) + len(data) * self._byte_time
+        self._wait_until(self._tx_clock)
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+        self.tx_count += len(data)
+
+    def _wait_until(self, when: float) -> None:
+        if self._byte_time:
+            delay = when - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)

@@ -1,0 +1,114 @@
+"""The serial line to the bootloader (pyserial): opening with clear errors, exact reads against a
+deadline, and the modem lines.
+
+pyserial's own timeout is set once to a short poll: changing it per read would reconfigure the
+port (a tcsetattr, and on USB adapters a control transfer) for every ACK. A read still returns as
+soon as its bytes are there, so the poll only bounds how late a deadline is noticed.
+"""
+from __future__ import annotations
+
+import errno
+import time
+
+import serial
+
+from tools.stm32boot.errors import BootTimeout, PortError
+
+POLL_S = 0.02
+
+
+class Port:
+    def __init__(self, name: str, baud: int, parity: str) -> None:
+        self.name = name
+        self.baud = baud
+        self.parity = parity
+        # Seconds one byte takes on the wire (start + 8 data + parity + stop).
+        self.byte_time = (11 if parity == "even" else 10) / baud
+        self._ser: serial.Serial | None = None
+
+    def open(self, rts: bool | None = None, dtr: bool | None = None) -> None:
+        """Open the port; `rts`/`dtr` are applied as it opens (no glitch on reset wiring)."""
+        try:
+            ser = serial.serial_for_url(
+                self.name, do_not_open=True, baudrate=self.baud, bytesize=8, stopbits=1,
+                parity=serial.PARITY_EVEN if self.parity == "even" else serial.PARITY_NONE,
+                timeout=POLL_S, write_timeout=5, exclusive=True)
+            if rts is not None:
+                ser.rts = rts
+            if dtr is not None:
+                ser.dtr = dtr
+            ser.open()
+        except serial.SerialException as exc:
+            raise PortError(_open_message(self.name, exc)) from exc
+        except (ValueError, OSError) as exc:
+            raise PortError("cannot open port %s: %s" % (self.name, exc)) from exc
+        self._ser = ser
+        self.flush_input()
+
+    def close(self) -> None:
+        if self._ser is not None:
+            try:
+                self._ser.close()
+            finally:
+                self._ser = None
+
+    def __enter__(self) -> "Port":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def ser(self) -> serial.Serial:
+        assert self._ser is not None, "port not open"
+        return self._ser
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.ser.write(data)
+        except serial.SerialTimeoutException as exc:
+            raise BootTimeout("writing to %s timed out (flow control stuck?)" % self.name) from exc
+        except serial.SerialException as exc:
+            raise PortError("port %s failed while writing: %s" % (self.name, exc)) from exc
+
+    def read(self, n: int, timeout: float) -> bytes:
+        """Up to n bytes, returning early once all n are in; fewer only when `timeout` expired."""
+        deadline = time.monotonic() + timeout + n * self.byte_time
+        try:
+            data = self.ser.read(n)
+            while len(data) < n and time.monotonic() < deadline:
+                data += self.ser.read(n - len(data))
+        except serial.SerialException as exc:
+            raise PortError("port %s failed while reading: %s" % (self.name, exc)) from exc
+        return data
+
+    def flush_input(self) -> None:
+        try:
+            self.ser.reset_input_buffer()
+        except (serial.SerialException, OSError):
+            pass  # some URL transports have no input queue to drop
+
+    def set_lines(self, rts: bool | None = None, dtr: bool | None = None) -> None:
+        """Assert (True) or release (False) RTS/DTR; the adapter's pins are low when asserted."""
+        try:
+            if rts is not None:
+                self.ser.rts = rts
+            if dtr is not None:
+                self.ser.dtr = dtr
+        except (OSError, serial.SerialException) as exc:
+            raise PortError("cannot drive RTS/DTR on %s: %s (a pty or adapter without modem lines?"
+                            " use --enter manual)" % (self.name, getattr(exc, "strerror", None) or exc)
+                            ) from exc
+
+
+def _open_message(name: str, exc: serial.SerialException) -> str:
+    code = exc.errno
+    if code is None and exc.args and isinstance(exc.args[0], int):
+        code = exc.args[0]
+    if code == errno.ENOENT:
+        return "port %s does not exist (is the adapter plugged in? check the name)" % name
+    if code in (errno.EAGAIN, errno.EBUSY) or "exclusively lock" in str(exc):
+        return "port %s is busy: another program has it open" % name
+    if code == errno.EACCES:
+        return "permission denied opening %s (join the 'dialout' group, or run with access)" % name
+    return "cannot open port %s: %s" % (name, exc)
