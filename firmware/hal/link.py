@@ -163,10 +163,15 @@ class Link:
             self._connect()
         except LinkError as exc:
             self.last_error = str(exc)
-            self._delay_s = min(self._delay_s * 2.0, self.cfg.reconnect_max_s)
             self._next_try_ns = now_ns + int(self._delay_s * 1e9)
+            self._delay_s = min(self._delay_s * 2.0, self.cfg.reconnect_max_s)
             return
         self.counters.reconnects += 1
+
+    @property
+    def next_retry_ns(self) -> int:
+        """Clock time of the next reopen attempt `service()` will make while disconnected."""
+        return self._next_try_ns
 
     def _connect(self) -> None:
         self._open()
@@ -189,8 +194,9 @@ class Link:
         self.counters.io_errors += 1
         self.last_error = "%s: %s" % (self.port, exc)
         self._drop()
-        self._delay_s = self.cfg.reconnect_min_s
-        self._next_try_ns = self._clock() + int(self._delay_s * 1e9)
+        lo = self.cfg.reconnect_min_s
+        self._next_try_ns = self._clock() + int(lo * 1e9)       # waits: min, 2 min, 4 min .. max
+        self._delay_s = min(lo * 2.0, self.cfg.reconnect_max_s)
 
     def link_lost(self, now_ns: int) -> bool:
         """True when disconnected or no telemetry for `link_timeout_ms` (counted from the open)."""

@@ -38,11 +38,27 @@ _REASONS = {
 }
 
 
+def _errno_of(exc: BaseException | None) -> int | None:
+    """The errno behind an exception, looking through pyserial's wrapping (termios.error too)."""
+    seen = 0
+    while exc is not None and seen < 4:
+        code = getattr(exc, "errno", None)
+        if code is None and exc.args and isinstance(exc.args[0], int):
+            code = exc.args[0]
+        if code is not None:
+            return code
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return None
+
+
 def _reason(exc: BaseException) -> str:
-    code = getattr(exc, "errno", None)
+    code = _errno_of(exc)
     if code in _REASONS:
         return _REASONS[code]
     text = str(exc)
+    if code is not None and code > 0 and not isinstance(exc, ValueError):
+        return os.strerror(code).lower()
     if "exclusively lock" in text:
         return _REASONS[errno.EAGAIN]
     if isinstance(exc, ValueError):
