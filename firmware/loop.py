@@ -1,0 +1,654 @@
+"""`python -m firmware [run] [--config F] [--overlay F]`: the vehicle's fixed-rate main loop.
+
+Camera → vision → controller → state machine → SETPOINT to the MCU, as the control task of a task
+table (firmware/scheduler.py) with the link drain, the event log and the status line as slower
+tasks. After warm-up the control tick allocates nothing: the frame, the detector's buffers and the
+link's frame buffers are preallocated, records use __slots__, events go into a ring of integer codes
+that the log task formats, the cyclic GC is frozen and off (collected at the status task's safe
+point if it must be). `--alloc-check WARMUP` proves it with tracemalloc. See docs/loop.md.
+
+Test options: `--max-ticks N` ends the run after N ticks; `--alloc-check WARMUP` runs WARMUP ticks,
+then traces allocations over the rest and prints one JSON line `{"alloc": {...}}` on stdout.
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import logging
+import os
+import signal
+import sys
+import time
+import tracemalloc
+
+import numpy as np
+
+from firmware import protocol as P
+from firmware import vehicle_state as VS
+from firmware.config import Config, ConfigError, load_config
+from firmware.controllers import ControllerError, make_controller
+from firmware.hal.camera import Camera, CameraError, camera_class
+from firmware.hal.clock import open_clock
+from firmware.hal.link import LinkError, open_link
+from firmware.hal.sdnotify import Notifier
+from firmware.hal.sim_shm import SimBridge, SimBridgeError
+from firmware.realtime import apply_realtime
+from firmware.scheduler import EventRing, Histogram, Scheduler, Task
+
+log = logging.getLogger("ains")
+_mono = time.monotonic_ns
+
+# ---- the task table: (name, rate Hz (None = the control rate), budget µs) ------------------------
+# The control task's budget is its share of the period; the others are small and run after it.
+LINK_HZ = 50.0          # telemetry drain + reconnect: the MCU sends telemetry at 50 Hz
+LOG_HZ = 10.0           # events formatted at most 100 ms after they happened
+CONTROL_BUDGET_FRACTION = 0.6
+LINK_BUDGET_US = 1000
+LOG_BUDGET_US = 2000
+STATUS_BUDGET_US = 5000
+
+# ---- event codes (the ring holds these; the log task formats them) -------------------------------
+EV_STATE = 1            # arg: old | new << 4 | why << 8 | causes << 16
+EV_CAMERA_LOST = 2      # arg: ms without a frame
+EV_CAMERA_ERROR = 3     # the backend raised (text in _camera_error)
+EV_CAMERA_REOPENED = 4  # arg: opens so far
+EV_CAMERA_RETRY = 5     # arg: next delay ms
+EV_LINK_LOST = 6
+EV_LINK_UP = 7          # arg: reconnects
+EV_HELLO = 8            # arg: protocol_version | board << 8 | drive_type << 16
+EV_VERSION = 9          # arg: the MCU's protocol version
+EV_CONFIGURED = 10
+EV_BOOT_FAILED = 11     # text in _boot_error
+EV_MCU_FAULT = 12       # arg: fault | faults << 16 | state << 32
+EV_MCU_STATE = 13       # arg: old | new << 8
+EV_ARM = 14
+EV_DISARM = 15
+EV_CLEAR = 16
+EV_GC = 17              # arg: objects collected at a safe point
+EV_LINK_STALE = 18      # arg: ms since telemetry
+
+_CAMERA_RETRY_MIN_NS = 100_000_000
+_CAMERA_RETRY_MAX_NS = 2_000_000_000
+_BOOT_RETRY_NS = 1_000_000_000
+_GC_SAFE_POINT_COUNT = 5000     # gen-0 container balance that makes the status task collect
+_I16 = 32767
+
+
+class FatalError(Exception):
+    """A start-up problem the user must fix; one line, non-zero exit."""
+
+
+def _i16(x: float) -> int:
+    v = int(x)
+    return _I16 if v > _I16 else (-_I16 if v < -_I16 else v)
+
+
+class VehicleLoop:
+    """Owns the devices, the detector, the controller, the state machine and the task table."""
+
+    def __init__(self, cfg: Config, notifier: Notifier | None = None) -> None:
+        self.cfg = cfg
+        self.notifier = notifier or Notifier()
+        self.events = EventRing(256)
+        self.sm = VS.VehicleStateMachine(cfg.loop, on_transition=self._on_transition)
+        self.f2w = Histogram(2, 10000)          # frame grabbed → setpoint bytes written
+        self.bridge: SimBridge | None = None
+        self.camera: Camera | None = None
+        self.link = None
+        self.detector = None
+        self.controller = None
+        self.scheduler: Scheduler | None = None
+        self.frame = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8)
+        self.frame_timeout_ns = cfg.camera.frame_timeout_ms * 1_000_000
+        self.last_frame_ns = 0
+        self.frames = 0
+        self.found_frames = 0
+        self.speed_mm_s = 0
+        self.curv_per_km = 0
+        self._held_curv = 0.0
+        self._cam_ok = False
+        self._cam_retry_ns = 0
+        self._cam_delay_ns = _CAMERA_RETRY_MIN_NS
+        self._camera_error = ""
+        self._link_ok = False
+        self._link_connected = False
+        self._booted = False
+        self._version_ok = True
+        self._mcu_version = 0
+        self._boot_retry_ns = 0
+        self._boot_error = ""
+        self._ready_sent = False
+        self._mcu_state = -1
+        self._fault_events = 0
+        self._status_t = 0
+        self._status_ticks = 0
+        self._status_frames = 0
+        self._status_found = 0
+        self.gc_collections = 0
+        self.gc_safe_points = 0
+        self.warm = False                       # steady state reached: stats reset, GC frozen
+
+    # ---- start-up (allocates freely) ---------------------------------------------------------
+
+    def start(self) -> None:
+        """Open everything; FatalError / CameraError / LinkError with one line on failure."""
+        cfg = self.cfg
+        lp = cfg.loop
+        if lp.clock == "sim" and cfg.camera.backend != "sim":
+            raise FatalError(f"[loop] clock = \"sim\" needs [camera] backend = \"sim\" "
+                             f"(got {cfg.camera.backend!r})")
+        apply_realtime(cfg.realtime, log)
+        if lp.arm_gpio >= 0:
+            log.warning("loop: [loop] arm_gpio %d: no GPIO backend in this build; arm with "
+                        "auto_arm or the ground station (request_arm)", lp.arm_gpio)
+        from firmware.vision import LineDetector       # imported here: its import is the slow one
+        self.detector = LineDetector(cfg)
+        self.controller = make_controller(cfg)
+        if lp.clock == "sim":
+            try:
+                self.bridge = SimBridge.attach(cfg.camera.device, cfg.camera.open_timeout_s)
+            except SimBridgeError as exc:
+                raise FatalError(str(exc)) from exc
+        self.clock = open_clock(lp.clock, self.bridge, lp.spin_us)
+        now_ns = self.clock.now_ns
+        kwargs = {"bridge": self.bridge} if self.bridge is not None else {}
+        self.camera = camera_class(cfg.camera.backend)(cfg.camera, now_ns, **kwargs)
+        self.camera.open()
+        self._cam_ok = True
+        self.link = open_link(cfg.link, now_ns)
+        self._link_connected = True
+        # warm the detector and controller on a real frame so their lazy buffers exist now
+        for _ in range(3):
+            self.controller.update(self.detector.detect(self.frame), self.frame, 0)
+        self.controller.reset()
+        self._build_scheduler()
+        self._set_bridge_state()
+        log.info("loop: started: camera %s %s %dx%d, link %s %s, controller %s, %s pacing at %g Hz, "
+                 "clock %s", cfg.camera.backend, self.camera.device, cfg.camera.width,
+                 cfg.camera.height, cfg.link.kind, self.link.port, lp.controller,
+                 self.scheduler.pacing, cfg.control_rate_hz, lp.clock)
+
+    def _build_scheduler(self) -> None:
+        cfg = self.cfg
+        rate = cfg.control_rate_hz
+        control = Task("control", self._control, rate,
+                       int(1e6 / rate * CONTROL_BUDGET_FRACTION))
+        tasks = [Task("link", self._link_task, min(LINK_HZ, rate), LINK_BUDGET_US),
+                 Task("log", self._log_task, min(LOG_HZ, rate), LOG_BUDGET_US),
+                 Task("status", self._status_task, 1.0 / cfg.loop.status_period_s,
+                      STATUS_BUDGET_US)]
+        pacing = "sim" if cfg.loop.clock == "sim" else cfg.loop.pacing
+        self.scheduler = Scheduler(
+            self.clock, control, tasks, pacing,
+            wait_frame=self.camera.wait_frame,
+            wait_tick=self.bridge.wait_tick if self.bridge is not None else None,
+            on_tick_end=self._tick_end if self.bridge is not None else None,
+            idle_timeout_ns=self.frame_timeout_ns // 2)
+
+    def _settle(self) -> None:
+        """Steady state begins: reset the statistics, freeze what start-up made, GC off."""
+        self.scheduler.reset_stats()
+        self.f2w.reset()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        if self._on_gc not in gc.callbacks:
+            gc.callbacks.append(self._on_gc)
+        self.warm = True
+
+    def _on_gc(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self.gc_collections += 1
+
+    # ---- requests from other threads (a MAVLink module, a button) -----------------------------
+
+    def request_arm(self) -> None:
+        self.sm.request_arm()
+
+    def request_disarm(self) -> None:
+        self.sm.request_disarm()
+
+    def request_mode(self, mode: str) -> None:
+        self.sm.request_mode(mode)
+
+    def request_clear(self) -> None:
+        self.sm.request_clear()
+
+    def request_stop(self) -> None:
+        """End the run (signal handlers call this): zero speed and DISARM follow in shutdown()."""
+        if self.scheduler is not None:
+            self.scheduler.stop = True
+
+    # ---- the control tick: allocation-free ------------------------------------------------------
+
+    def _control(self, now: int) -> None:
+        new = False
+        found = False
+        t0 = 0
+        if self._cam_ok:
+            t0 = _mono()
+            try:
+                ts = self.camera.grab_into(self.frame)
+            except CameraError as exc:
+                self._camera_failed(now, exc)
+                ts = 0
+            if ts:
+                det = self.detector.detect(self.frame)
+                self.controller.update(det, self.frame, ts)
+                self.last_frame_ns = now
+                new = True
+                found = det.found
+                self.frames += 1
+                if found:
+                    self.found_frames += 1
+            elif now - self.last_frame_ns > self.frame_timeout_ns and self._cam_ok:
+                self.events.push(EV_CAMERA_LOST, (now - self.last_frame_ns) // 1_000_000, now)
+                self._camera_down(now)
+        elif now >= self._cam_retry_ns:
+            self._camera_reopen(now)
+
+        sm = self.sm
+        tel = self.link.telemetry
+        act = sm.step(now, new, found, self._cam_ok, self._link_ok, self._booted, self._version_ok,
+                      tel.state, tel.faults)
+        ctl = self.controller
+        if sm.speed_factor > 0.0:
+            if not sm.hold_curvature:
+                self._held_curv = ctl.curvature_1pm
+            self.speed_mm_s = _i16(ctl.speed_m_s * sm.speed_factor * 1000.0)
+            self.curv_per_km = _i16(self._held_curv * 1000.0)
+        else:
+            self.speed_mm_s = 0
+            self.curv_per_km = 0
+        link = self.link
+        if link.connected:
+            link.send_setpoint(self.speed_mm_s, self.curv_per_km)
+            if new:
+                self.f2w.add(_mono() - t0)
+            if act:
+                self._act(act, now)
+        self.notifier.watchdog()
+
+    def _act(self, act: int, now: int) -> None:
+        link = self.link
+        if act & VS.ACT_DISARM:
+            link.disarm()
+            self.events.push(EV_DISARM, 0, now)
+        if act & VS.ACT_CLEAR:
+            link.clear_faults()
+            self.events.push(EV_CLEAR, 0, now)
+        if act & VS.ACT_ARM:
+            self.controller.reset()
+            link.arm()
+            self.events.push(EV_ARM, 0, now)
+
+    def _on_transition(self, old: int, new: int, why: int, causes: int, now: int) -> None:
+        self.events.push(EV_STATE, old | new << 4 | why << 8 | causes << 16, now)
+        if new == VS.READY and not self.warm:
+            self._settle()
+        if self.bridge is not None:
+            self.bridge.set_loop_state(new)
+
+    def _tick_end(self, seq: int) -> None:
+        """Lockstep: the setpoint of this tick is written; let the simulator step the MCU."""
+        self.bridge.post_tick_done(seq, self.link.counters.tx_bytes)
+
+    # ---- camera faults (not the steady state: may allocate) ----------------------------------
+
+    def _camera_failed(self, now: int, exc: CameraError) -> None:
+        self._camera_error = str(exc)
+        self.events.push(EV_CAMERA_ERROR, 0, now)
+        self._camera_down(now)
+
+    def _camera_down(self, now: int) -> None:
+        self._cam_ok = False
+        self.camera.close()
+        self._cam_delay_ns = _CAMERA_RETRY_MIN_NS
+        self._cam_retry_ns = now + self._cam_delay_ns
+
+    def _camera_reopen(self, now: int) -> None:
+        try:
+            self.camera.open()
+        except CameraError as exc:
+            self._camera_error = str(exc)
+            self._cam_delay_ns = min(self._cam_delay_ns * 2, _CAMERA_RETRY_MAX_NS)
+            self._cam_retry_ns = now + self._cam_delay_ns
+            self.events.push(EV_CAMERA_RETRY, self._cam_delay_ns // 1_000_000, now)
+            return
+        self._cam_ok = True
+        self.last_frame_ns = self.clock.now_ns()
+        self.events.push(EV_CAMERA_REOPENED, self.camera.opens, now)
+
+    # ---- the link task: drain telemetry, reconnect, boot ---------------------------------------
+
+    def _link_task(self, now: int) -> None:
+        link = self.link
+        if not link.connected:
+            link.service(now)
+            if link.connected:
+                self.events.push(EV_LINK_UP, link.counters.reconnects, now)
+        link.poll()
+        connected = link.connected
+        if self._link_connected and not connected:
+            self.events.push(EV_LINK_LOST, 0, now)
+        if not connected:
+            self._booted = False                 # whoever answers next must be booted again
+            self._version_ok = True
+        self._link_connected = connected
+        ok = connected and not link.link_lost(now)
+        if self._link_ok and connected and not ok:
+            self.events.push(EV_LINK_STALE, (now - link.telemetry_ns) // 1_000_000, now)
+        self._link_ok = ok
+        if connected and not self._booted and self._version_ok and now >= self._boot_retry_ns:
+            self._boot(now)
+        state = link.telemetry.state
+        if state != self._mcu_state and link.telemetry_count:
+            self.events.push(EV_MCU_STATE, (self._mcu_state & 0xFF) | state << 8, now)
+            self._mcu_state = state
+        if link.fault_events != self._fault_events:
+            self._fault_events = link.fault_events
+            f = link.last_fault
+            self.events.push(EV_MCU_FAULT, f.fault | f.faults << 16 | f.state << 32, now)
+
+    def _boot(self, now: int) -> None:
+        """HELLO, version check, PARAM_SET of [drive]: blocking, only in BOOT (vehicle disarmed)."""
+        link = self.link
+        cfg = self.cfg
+        self._set_blocked(True)
+        try:
+            hello = link.wait_hello(cfg.link.hello_timeout_s)
+            self.events.push(EV_HELLO, hello.protocol_version | hello.board << 8
+                             | hello.drive_type << 16, now)
+            link.configure(cfg.drive, cfg.link.hello_timeout_s)
+        except LinkError as exc:
+            hello = link.hello
+            if hello is not None and hello.protocol_version != P.PROTOCOL_VERSION:
+                self._version_ok = False
+                self._mcu_version = hello.protocol_version
+                self.events.push(EV_VERSION, hello.protocol_version, now)
+            else:
+                self._boot_error = str(exc)
+                self.events.push(EV_BOOT_FAILED, 0, now)
+                self._boot_retry_ns = now + _BOOT_RETRY_NS
+            return
+        finally:
+            self._set_blocked(False)
+            self.last_frame_ns = self.clock.now_ns()   # the wait was ours, not the camera's
+        self._booted = True
+        self._link_ok = not link.link_lost(self.clock.now_ns())
+        self.events.push(EV_CONFIGURED, 0, now)
+        if not self._ready_sent:
+            self._ready_sent = True
+            self.notifier.ready()
+
+    def _set_blocked(self, blocked: bool) -> None:
+        if self.bridge is not None:
+            self.bridge.set_blocked(blocked, self.link.counters.tx_bytes)
+
+    def _set_bridge_state(self) -> None:
+        if self.bridge is not None:
+            self.bridge.set_loop_state(self.sm.state)
+
+    # ---- the log and status tasks (format; outside the control tick) ---------------------------
+
+    def _log_task(self, now: int) -> None:
+        ev = self.events
+        if not ev.pending():
+            return
+        if ev.dropped:
+            log.warning("loop: %d events dropped (ring full)", ev.dropped)
+            ev.dropped = 0
+        while ev.pending():
+            code, arg, t = ev.pop()
+            self._log_event(code, arg, t)
+
+    def _log_event(self, code: int, arg: int, t: int) -> None:
+        if code == EV_STATE:
+            old, new, why, causes = arg & 0xF, arg >> 4 & 0xF, arg >> 8 & 0xFF, arg >> 16
+            text = "state %s -> %s (%s)" % (VS.STATE_NAMES[old], VS.STATE_NAMES[new],
+                                           VS.WHY_NAMES[why])
+            if new == VS.FAULT:
+                text += ": " + ", ".join(n for b, n in VS.CAUSE_NAMES.items() if causes & b)
+                if causes & VS.CAUSE_VERSION:
+                    text += " (the MCU speaks protocol version %d, this program speaks %d: " \
+                            "refusing to arm)" % (self._mcu_version, P.PROTOCOL_VERSION)
+                log.warning(text)
+            else:
+                log.info(text)
+        elif code == EV_CAMERA_LOST:
+            log.error("camera: %s %s: no frame for %d ms (frame_timeout_ms %d): zero speed",
+                      self.cfg.camera.backend, self.camera.device, arg,
+                      self.cfg.camera.frame_timeout_ms)
+        elif code == EV_CAMERA_ERROR:
+            log.error("camera: %s", self._camera_error)
+        elif code == EV_CAMERA_REOPENED:
+            log.info("camera: %s %s reopened", self.cfg.camera.backend, self.camera.device)
+        elif code == EV_CAMERA_RETRY:
+            log.warning("camera: reopen failed (%s); next try in %d ms", self._camera_error, arg)
+        elif code == EV_LINK_LOST:
+            log.error("link: lost (%s); reconnecting with backoff, the MCU watchdog stops the "
+                      "motors meanwhile", self.link.last_error or self.link.port)
+        elif code == EV_LINK_UP:
+            log.info("link: %s reconnected (%d reconnects)", self.link.port, arg)
+        elif code == EV_LINK_STALE:
+            log.error("link: %s: no telemetry for %d ms (link_timeout_ms %d)", self.link.port,
+                      arg, self.cfg.link.link_timeout_ms)
+        elif code == EV_HELLO:
+            h = self.link.hello
+            log.info("link: HELLO from the MCU: protocol %d, board %s, drive %s%s", arg & 0xFF,
+                     P.BOARD_NAMES.get(arg >> 8 & 0xFF, arg >> 8 & 0xFF),
+                     "ackermann" if arg >> 16 & 0xFF else "differential",
+                     "" if h is None else ", firmware %d.%d.%d build %08x" % (
+                         h.fw_major, h.fw_minor, h.fw_patch, h.build_id))
+        elif code == EV_VERSION:
+            log.error("link: %s: the MCU speaks protocol version %d, this program speaks %d: "
+                      "refusing to arm (flash matching firmware)", self.link.port, arg,
+                      P.PROTOCOL_VERSION)
+        elif code == EV_CONFIGURED:
+            log.info("link: [drive] sent to the MCU (%s)", self.cfg.drive.type)
+        elif code == EV_BOOT_FAILED:
+            log.warning("link: boot: %s; retrying", self._boot_error)
+        elif code == EV_MCU_FAULT:
+            fault, faults, state = arg & 0xFFFF, arg >> 16 & 0xFFFF, arg >> 32 & 0xFF
+            log.error("mcu: fault %s raised (latched: %s), MCU state %s",
+                      P.FAULT_NAMES.get(fault, hex(fault)), _fault_names(faults),
+                      P.STATE_NAMES.get(state, state))
+        elif code == EV_MCU_STATE:
+            old, new = arg & 0xFF, arg >> 8 & 0xFF
+            log.info("mcu: state %s -> %s", P.STATE_NAMES.get(old, "?") if old != 0xFF else "?",
+                     P.STATE_NAMES.get(new, new))
+        elif code == EV_ARM:
+            log.info("mcu: ARM sent")
+        elif code == EV_DISARM:
+            log.info("mcu: DISARM sent")
+        elif code == EV_CLEAR:
+            log.info("mcu: CLEAR_FAULTS sent")
+        elif code == EV_GC:
+            log.info("loop: garbage collected at a safe point (%d objects)", arg)
+
+    def status_text(self, now: int) -> str:
+        s = self.scheduler
+        dt = (now - self._status_t) / 1e9 if self._status_t else 0.0
+        rate = (s.ticks - self._status_ticks) / dt if dt > 0 else 0.0
+        frames = self.frames - self._status_frames
+        found = self.found_frames - self._status_found
+        c = self.link.counters
+        tel = self.link.telemetry
+        over = ",".join("%s:%d" % (t.name, t.overruns) for t in (s.control,) + s.tasks)
+        return ("state=%s rate=%.1fHz jitter_p50=%dus p99=%dus max=%dus tick_cpu_p50=%dus "
+                "line=%.0f%% frames=%d missed=%d overruns=%s mcu=%s faults=%s out=%d/%d "
+                "link tx=%d rx=%d err=%d reconnects=%d io_errors=%d"
+                % (VS.STATE_NAMES[self.sm.state], rate, s.jitter.percentile_ns(50) // 1000,
+                   s.jitter.percentile_ns(99) // 1000, s.jitter.max_ns // 1000,
+                   s.tick_cpu.percentile_ns(50) // 1000, 100.0 * found / frames if frames else 0.0,
+                   frames, s.missed, over, P.STATE_NAMES.get(tel.state, tel.state),
+                   _fault_names(tel.faults), tel.out_a, tel.out_b, c.tx_frames, c.rx_frames,
+                   c.rx_errors, c.reconnects, c.io_errors))
+
+    def _status_task(self, now: int) -> None:
+        if self._status_t:
+            text = self.status_text(now)
+            log.info("status: %s", text)
+            self.notifier.status(text)
+        self._status_t = now
+        self._status_ticks = self.scheduler.ticks
+        self._status_frames = self.frames
+        self._status_found = self.found_frames
+        if self.warm and gc.get_count()[0] > _GC_SAFE_POINT_COUNT:
+            n = gc.collect(0)                   # a safe point: between ticks, off the hot path
+            self.gc_safe_points += 1
+            self.events.push(EV_GC, n, now)
+
+    # ---- run and shutdown ----------------------------------------------------------------------
+
+    def run(self, max_ticks: int = 0) -> int:
+        return self.scheduler.run(max_ticks)
+
+    def shutdown(self, reason: str = "stop") -> None:
+        """Zero speed and DISARM, wait briefly for the MCU to confirm, release everything."""
+        link = self.link
+        if link is not None and link.connected:
+            self._set_blocked(True)
+            for _ in range(3):
+                link.send_setpoint(0, 0)
+            link.disarm()
+            deadline = time.monotonic() + 0.5
+            while time.monotonic() < deadline:
+                link.poll()
+                t = link.telemetry
+                if link.telemetry_ns and t.state != P.STATE_ARMED and t.state != P.STATE_STOPPING:
+                    break
+                time.sleep(0.005)
+            self._set_blocked(False)
+            log.info("loop: %s: zero speed and DISARM sent (MCU %s)", reason,
+                     P.STATE_NAMES.get(link.telemetry.state, link.telemetry.state))
+        if self.scheduler is not None:
+            self._log_task(0)
+            log.info("loop: stopped after %d ticks: %s", self.scheduler.ticks,
+                     self.status_text(self.clock.now_ns()))
+        self.notifier.stopping()
+        if link is not None:
+            link.close()
+        if self.camera is not None:
+            self.camera.close()
+        if self.bridge is not None:
+            self.bridge.close()
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
+        gc.enable()
+
+
+def _fault_names(faults: int) -> str:
+    if not faults:
+        return "none"
+    return "+".join(n for b, n in sorted(P.FAULT_NAMES.items()) if faults & b) or hex(faults)
+
+
+class _Formatter(logging.Formatter):
+    """One line per event; under journald a `<N>` priority prefix (SyslogLevelPrefix) instead of
+    a level word, since journald stamps the time and unit itself."""
+
+    PRIO = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
+            logging.CRITICAL: 2}
+
+    def __init__(self, journal: bool) -> None:
+        super().__init__()
+        self.journal = journal
+
+    def format(self, record: logging.LogRecord) -> str:
+        msg = record.getMessage().replace("\n", " ")
+        if self.journal:
+            return "<%d>%s" % (self.PRIO.get(record.levelno, 6), msg)
+        return "%s %s" % (record.levelname.lower(), msg)
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Formatter(bool(os.environ.get("JOURNAL_STREAM"))))
+    log.handlers[:] = [handler]
+    log.setLevel(level)
+    log.propagate = False
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m firmware", description="Run the vehicle loop.")
+    ap.add_argument("--config", help="configuration file laid over firmware/config.toml")
+    ap.add_argument("--overlay", help="a second file laid over that (only the keys it changes)")
+    ap.add_argument("--max-ticks", type=int, default=0, metavar="N",
+                    help="test option: stop after N control ticks (0 = run until a signal)")
+    ap.add_argument("--alloc-check", type=int, default=-1, metavar="WARMUP",
+                    help="test option: after WARMUP ticks trace allocations (tracemalloc) over the "
+                         "rest of the run; print one JSON line {\"alloc\": ...} on stdout")
+    ap.add_argument("--quiet", action="store_true", help="log warnings and errors only")
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None, command: str = "run") -> int:
+    args = _parse(list(sys.argv[1:] if argv is None else argv))
+    setup_logging(logging.WARNING if args.quiet else logging.INFO)
+    try:
+        cfg = load_config(args.config, args.overlay)
+    except ConfigError as exc:
+        log.error("config: %s", exc)
+        return 2
+    loop = VehicleLoop(cfg)
+    try:
+        loop.start()
+    except (FatalError, CameraError, LinkError, ControllerError, ValueError, OSError) as exc:
+        log.error("start: %s", exc)
+        loop.shutdown("start failed")
+        return 1
+
+    def on_signal(signum, frame) -> None:
+        loop.request_stop()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    rc = 0
+    reason = "signal"
+    try:
+        if args.alloc_check >= 0:
+            report = alloc_check(loop, args.alloc_check, args.max_ticks)
+            print(json.dumps({"alloc": report}), flush=True)
+            reason = "max ticks"
+        else:
+            ran = loop.run(args.max_ticks)
+            if args.max_ticks and ran >= args.max_ticks:
+                reason = "max ticks"
+    except SimBridgeError as exc:
+        log.error("sim: %s", exc)
+        reason, rc = "simulator gone", 1
+    finally:
+        loop.shutdown(reason)
+    return rc
+
+
+def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
+    """Run `warmup` ticks, then `max_ticks - warmup` under tracemalloc; what stayed allocated."""
+    loop.run(warmup)
+    measured = max(max_ticks - warmup, 1)
+    gc_before = loop.gc_collections
+    frame_bytes = loop.frame.nbytes
+    tracemalloc.start(10)
+    # Values the tick keeps (ints in records: timestamps, counters) are replaced each tick; the
+    # ones made before tracing began are not traced, so the first traced ticks look like growth.
+    # Run a short traced warm-up first, then measure the change of live memory over the run.
+    loop.run(min(200, measured))
+    snap0 = tracemalloc.take_snapshot()
+    base, _ = tracemalloc.get_traced_memory()
+    tracemalloc.reset_peak()
+    ran = loop.run(measured)
+    current, peak = tracemalloc.get_traced_memory()
+    top = []
+    if current != base:                     # where it went: the largest differences first
+        diff = tracemalloc.take_snapshot().compare_to(snap0, "lineno")
+        top = ["%+d B %+d blocks at %s:%d" % (st.size_diff, st.count_diff,
+                                              st.traceback[-1].filename, st.traceback[-1].lineno)
+               for st in diff[:6] if st.size_diff]
+    tracemalloc.stop()
+    return {"ticks": ran, "warm": loop.warm, "state": VS.STATE_NAMES[loop.sm.state],
+            "net_bytes": current - base, "peak_bytes": peak - base, "frame_bytes": frame_bytes,
+            "bytes_per_tick": (current - base) / ran if ran else 0.0,
+            "gc_collections": loop.gc_collections - gc_before, "gc_enabled": gc.isenabled(),
+            "frames": loop.frames, "top": top}
