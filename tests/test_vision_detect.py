@@ -175,9 +175,10 @@ def test_detect_returns_the_same_object_updated_in_place() -> None:
     cx = first.cx
     second = det.detect(line_frame(offset=-100).frame)
     assert second is first and first.cx < cx - 150
-    bands = first.bands
+    bands, profile = first.bands, first.profiles["yellow"]
     det.detect(line_frame(line=False).frame)
     assert first.bands is bands and not first.found
+    assert first.profiles["yellow"] is profile and not profile.found
 
 
 @pytest.mark.parametrize("mode", ["paper", "fast"])
