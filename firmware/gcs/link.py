@@ -1,0 +1,473 @@
+"""GcsLink: the MAVLink ground-station link, in its own thread beside the control loop.
+
+Out: HEARTBEAT, SYS_STATUS and the MCU counters at 1 Hz, NAMED_VALUE_FLOAT at `[gcs] telemetry_hz`,
+STATUSTEXT on state changes and faults. In: arm/disarm, mode changes, MANUAL_CONTROL, the parameter
+protocol. The loop is reached only through `VehiclePort` (firmware/gcs/port.py): the link reads its
+snapshot and calls its request methods from this thread, so the control tick never waits for the
+radio. docs/gcs.md documents every number.
+"""
+from __future__ import annotations
+
+import logging
+import select
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from firmware.config import Config
+
+from . import port as P
+from .endpoint import mavutil, open_endpoint, check_url
+from .errors import GcsError
+from .keyfile import load_key
+from .params import ParamStore, label
+from .signing import SignatureGuard
+
+log = logging.getLogger("firmware.gcs")
+mav = mavutil.mavlink
+
+S = 1_000_000_000                    # ns per second
+POLL_S = 0.02                        # longest wait for input: housekeeping runs at least at 50 Hz
+SNAPSHOT_MIN_NS = 10_000_000         # read the loop's snapshot at most every 10 ms
+MAX_DATAGRAMS = 64                   # per wake-up, so a flood cannot starve the telemetry schedule
+NOTICE_PERIOD_NS = 5 * S             # repeated warnings (unsigned frames) at most this often
+STATUSTEXT_LEN = 50
+
+SEV_EMERGENCY, SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 0, 2, 4, 5, 6
+STATE_SEVERITY = {"FAULT": SEV_CRITICAL, "ESTOP": SEV_EMERGENCY, "LINE_LOST": SEV_WARNING}
+
+
+class GcsLink:
+    """Start with `start()` (or `with GcsLink(...)`); `stop()` is safe to call twice."""
+
+    def __init__(self, cfg: Config, port: P.VehiclePort, overlay: str | Path | None = None) -> None:
+        self.cfg = cfg
+        self.g = cfg.gcs
+        self.port = port
+        check_url(self.g.url)
+        self.key = load_key(self.g.key_file) if self.g.key_file else None
+        self.params = ParamStore(cfg, self.g.param_file or overlay)
+        self.sysid, self.compid = self.g.system_id, self.g.component_id
+        self.counters: dict[str, int] = dict.fromkeys((
+            "rx_messages", "rx_bad_data", "rx_truncated", "unsigned_refused", "badsig_refused",
+            "replay_refused", "commands", "commands_denied", "manual_inputs", "manual_timeouts",
+            "params_set", "params_refused", "gcs_failsafes", "internal_errors"), 0)
+        self._conn: Any = None
+        self._guard: SignatureGuard | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._handlers: dict[str, Callable[[Any], None]] = {
+            "HEARTBEAT": self._on_heartbeat, "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int, "SET_MODE": self._on_set_mode,
+            "MANUAL_CONTROL": self._on_manual, "PARAM_REQUEST_LIST": self._on_param_list,
+            "PARAM_REQUEST_READ": self._on_param_read, "PARAM_SET": self._on_param_set,
+            "SETUP_SIGNING": self._on_setup_signing,
+        }
+
+    # ---- lifecycle -------------------------------------------------------------------------------
+
+    def start(self) -> "GcsLink":
+        """Open the endpoint (GcsError names the URL on failure) and start the link thread."""
+        if self._thread is not None:
+            return self
+        self._conn = open_endpoint(self.g.url, self.g.baud, self.sysid, self.compid)
+        if self.key is not None:
+            self._guard = SignatureGuard(self._conn, self.key)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="gcs-link", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except OSError:
+                pass
+            self._conn = None
+
+    def __enter__(self) -> "GcsLink":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """The bound UDP/TCP address (tests bind port 0 and ask)."""
+        sock = getattr(self._conn, "port", None)
+        try:
+            return sock.getsockname() if sock is not None and hasattr(sock, "getsockname") else None
+        except OSError:
+            return None
+
+    def stats(self) -> dict[str, int]:
+        """Counters (a copy; safe from any thread): refused frames, commands, timeouts, failsafes."""
+        if self._guard is not None:
+            self.counters["unsigned_refused"] = self._guard.unsigned
+            self.counters["badsig_refused"] = self._guard.bad
+            self.counters["replay_refused"] = self._guard.replay
+        return dict(self.counters)
+
+    # ---- the thread ------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        now = time.monotonic_ns()
+        self._t0 = now
+        self._hb_due = self._tel_due = now
+        self._tel_period = int(S / self.g.telemetry_hz)
+        self._snap = P.VehicleSnapshot()
+        self._snap_at = 0
+        self._reported: P.VehicleSnapshot | None = None
+        self._gcs_seen_ns = now                # silence is counted from start: see docs/gcs.md
+        self._gcs_present = False
+        self._failsafe_latched = False
+        self._manual_at = 0
+        self._manual_active = False
+        self._notice_at: dict[str, int] = {}
+        self._text_id = 0
+        self._said_live_only = False
+        self._bad_logged = 0
+        while not self._stop.is_set():
+            try:
+                wait = min(POLL_S, max(0, min(self._hb_due, self._tel_due) - time.monotonic_ns()) / S)
+                self._receive(wait)
+                self._housekeeping(time.monotonic_ns())
+            except Exception:   # a bug or a vehicle-side error: counted and logged, the link lives on
+                self.counters["internal_errors"] += 1
+                if self._bad_logged < 5:
+                    self._bad_logged += 1
+                    log.exception("gcs link: error in the link thread (counted)")
+                time.sleep(POLL_S)
+
+    # ---- input -----------------------------------------------------------------------------------
+
+    def _receive(self, wait: float) -> None:
+        conn = self._conn
+        sock = getattr(conn, "port", None)
+        try:
+            ready, _, _ = select.select([conn.fd if conn.fd is not None else sock], [], [], wait)
+        except (OSError, ValueError, TypeError):
+            time.sleep(wait)
+            return
+        if not ready:
+            return
+        if isinstance(conn, mavutil.mavudp):
+            for _ in range(MAX_DATAGRAMS):
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:       # ICMP port unreachable from a vanished client, etc.
+                    return
+                msgs = self._parse(data, datagram=True)
+                if msgs and conn.udp_server:
+                    # only a peer that sent a valid (and, with a key, signed) frame gets telemetry
+                    conn.clients.add(addr)
+                    conn.clients_last_alive[addr] = time.time()
+                for m in msgs:
+                    self._dispatch(m)
+        else:
+            data = conn.recv(4096)
+            if data:
+                for m in self._parse(data if isinstance(data, (bytes, bytearray)) else data.encode(),
+                                     datagram=False):
+                    self._dispatch(m)
+
+    def _parse(self, data: bytes, datagram: bool) -> list[Any]:
+        """Whole messages in `data`; BAD_DATA and parser exceptions are counted, never raised."""
+        m_ = self._conn.mav
+        out: list[Any] = []
+        try:
+            m = m_.parse_char(data)
+            while m is not None:
+                if m.get_type() == "BAD_DATA":
+                    if "signature" not in str(getattr(m, "reason", "")):   # those the guard counts
+                        self.counters["rx_bad_data"] += 1
+                else:
+                    out.append(m)
+                m = m_.parse_char(b"")
+        except Exception:             # MAVError, struct.error on hostile lengths …
+            self.counters["rx_bad_data"] += 1
+            self._reset_parser()
+        if datagram and m_.buf_len():
+            # MAVLink never splits a frame across datagrams: a tail is a truncated frame, and
+            # keeping it would swallow the start of the next datagram
+            self.counters["rx_truncated"] += 1
+            self._reset_parser()
+        return out
+
+    def _reset_parser(self) -> None:
+        m_ = self._conn.mav
+        m_.buf = bytearray()
+        m_.buf_index = 0
+        m_.expected_length = mav.HEADER_LEN_V1 + 2
+        m_.have_prefix_error = False
+
+    def _dispatch(self, m: Any) -> None:
+        if m.get_srcSystem() == self.sysid and m.get_srcComponent() == self.compid:
+            return                    # our own frames echoed back (broadcast, loops)
+        self.counters["rx_messages"] += 1
+        handler = self._handlers.get(m.get_type())
+        if handler is not None:
+            handler(m)
+
+    def _for_us(self, system: int, component: int | None = None) -> bool:
+        return system in (0, self.sysid) and (component is None or component in (0, self.compid))
+
+    def _on_heartbeat(self, m: Any) -> None:
+        if m.type != mav.MAV_TYPE_GCS:
+            return
+        self._gcs_seen_ns = time.monotonic_ns()
+        if not self._gcs_present:
+            self._gcs_present = True
+            if self._failsafe_latched:
+                self._text(SEV_WARNING, "GCS back; failsafe holds until a mode change or arm")
+
+    # commands
+
+    def _on_command_long(self, m: Any) -> None:
+        if self._for_us(m.target_system, m.target_component):
+            self._command(m, m.command, (m.param1, m.param2, m.param3, m.param4))
+
+    def _on_command_int(self, m: Any) -> None:
+        if self._for_us(m.target_system, m.target_component):
+            self._command(m, m.command, (m.param1, m.param2, m.param3, m.param4))
+
+    def _on_set_mode(self, m: Any) -> None:
+        # the legacy SET_MODE message: ArduPilot answers it with a COMMAND_ACK for command 11
+        if self._for_us(m.target_system):
+            result, why = self._set_mode(int(m.custom_mode))
+            self._ack(m, mav.MAVLINK_MSG_ID_SET_MODE, result, why, "mode change")
+
+    def _command(self, m: Any, cmd: int, p: tuple[float, ...]) -> None:
+        self.counters["commands"] += 1
+        why = ""
+        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            what = "arm" if p[0] == 1 else "disarm"
+            if p[0] == 1:
+                ok, why = self.port.request_arm()
+                if ok:
+                    self._failsafe_latched = False
+            elif p[0] == 0:
+                ok, why = self.port.request_disarm()
+            else:
+                ok, why = False, "param1 must be 1 (arm) or 0 (disarm)"
+            result = mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_DENIED
+        elif cmd == mav.MAV_CMD_DO_SET_MODE:
+            what = "mode change"
+            result, why = self._set_mode(int(p[1]))
+        elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
+                cmd == mav.MAV_CMD_REQUEST_MESSAGE and int(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
+            what = "request"
+            self._send_autopilot_version()
+            result = mav.MAV_RESULT_ACCEPTED
+        else:
+            what, result = "command", mav.MAV_RESULT_UNSUPPORTED
+        self._ack(m, cmd, result, why, what)
+
+    def _set_mode(self, number: int) -> tuple[int, str]:
+        name = P.MODE_NAMES.get(number)
+        if name is None:
+            return mav.MAV_RESULT_DENIED, f"unknown mode {number} (HOLD 4, FOLLOW_LINE 10, MANUAL 0)"
+        ok, why = self.port.request_mode(name)
+        if ok:
+            self._failsafe_latched = False
+            return mav.MAV_RESULT_ACCEPTED, ""
+        return mav.MAV_RESULT_DENIED, why
+
+    def _ack(self, m: Any, cmd: int, result: int, why: str, what: str) -> None:
+        self._conn.mav.command_ack_send(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+        if result == mav.MAV_RESULT_DENIED:
+            self.counters["commands_denied"] += 1
+            self._text(SEV_WARNING, f"{what} refused: {why or 'denied'}")
+
+    # manual control
+
+    def _on_manual(self, m: Any) -> None:
+        if not self._for_us(m.target):
+            return
+        now = time.monotonic_ns()
+        speed = max(-1.0, min(1.0, m.x / 1000.0))
+        steer = max(-1.0, min(1.0, m.y / 1000.0))
+        self.port.manual_input(speed, steer, now)
+        self.counters["manual_inputs"] += 1
+        self._manual_at = now
+        self._manual_active = True
+
+    # parameters
+
+    def _on_param_list(self, m: Any) -> None:
+        if self._for_us(m.target_system, m.target_component):
+            for i in range(len(self.params)):
+                self._send_param(i)
+
+    def _on_param_read(self, m: Any) -> None:
+        if not self._for_us(m.target_system, m.target_component):
+            return
+        i = m.param_index if m.param_index >= 0 else self.params.index_of(_pid(m.param_id))
+        if i is None or i >= len(self.params):
+            self._text(SEV_INFO, f"no parameter {_pid(m.param_id) or m.param_index}")
+            return
+        self._send_param(i)
+
+    def _on_param_set(self, m: Any) -> None:
+        if not self._for_us(m.target_system, m.target_component):
+            return
+        pid = _pid(m.param_id)
+        i = self.params.index_of(pid)
+        if i is None:
+            self._text(SEV_WARNING, f"PARAM_SET: no parameter {pid}")
+            return
+        ok, why, changes = self.params.set(i, float(m.param_value))
+        if ok:
+            self.counters["params_set"] += 1
+            self.port.apply_params(changes, self.params.cfg)
+            if not self.params.persistent and not self._said_live_only:
+                self._said_live_only = True
+                self._text(SEV_NOTICE, "params live only: no [gcs] param_file or --overlay")
+        else:
+            self.counters["params_refused"] += 1
+            self._text(SEV_WARNING, f"refused {why}")
+        self._send_param(i)           # the new value, or the old one on refusal
+
+    def _send_param(self, i: int) -> None:
+        self._conn.mav.param_value_send(self.params.ids[i].encode("ascii"), self.params.value(i),
+                                        mav.MAV_PARAM_TYPE_REAL32, len(self.params), i)
+
+    def _on_setup_signing(self, m: Any) -> None:
+        if self._for_us(m.target_system, m.target_component):
+            self._notice("setup", SEV_WARNING, "SETUP_SIGNING ignored: the key comes from [gcs] key_file")
+
+    # ---- output ----------------------------------------------------------------------------------
+
+    def _housekeeping(self, now: int) -> None:
+        if now - self._snap_at >= SNAPSHOT_MIN_NS:
+            self._snap = self.port.snapshot()
+            self._snap_at = now
+            self._report_changes(self._snap)
+        if now >= self._hb_due:
+            self._send_slow(self._snap, now)
+            self._hb_due = max(self._hb_due + S, now + S // 2)
+        if now >= self._tel_due:
+            self._send_fast(self._snap, now)
+            self._tel_due = max(self._tel_due + self._tel_period, now + self._tel_period // 2)
+        if self._manual_active and now - self._manual_at > self.g.manual_timeout_s * S:
+            self._manual_active = False
+            self.counters["manual_timeouts"] += 1
+            self.port.manual_input(0.0, 0.0, now)
+            self._text(SEV_WARNING, f"MANUAL_CONTROL timeout ({self.g.manual_timeout_s} s): zero speed")
+        if now - self._gcs_seen_ns > self.g.timeout_s * S:
+            if self._gcs_present or not self._failsafe_latched:
+                self._gcs_lost()
+
+    def _gcs_lost(self) -> None:
+        first = not self._failsafe_latched
+        self._gcs_present = False
+        if self.g.required and first:
+            self._failsafe_latched = True
+            self.counters["gcs_failsafes"] += 1
+            self.port.gcs_failsafe(self.g.failsafe_action)
+            self._text(SEV_CRITICAL, f"GCS lost for {self.g.timeout_s} s: failsafe {self.g.failsafe_action}")
+        elif not self.g.required:
+            self._failsafe_latched = True   # nothing to do; remember so this runs once per loss
+
+    def _report_changes(self, s: P.VehicleSnapshot) -> None:
+        old = self._reported
+        self._reported = s
+        if old is None:
+            self._text(SEV_INFO, f"AINS state {s.state}, {'armed' if s.armed else 'disarmed'}")
+            old = P.VehicleSnapshot(state=s.state, armed=s.armed)
+        if s.state != old.state:
+            self._text(STATE_SEVERITY.get(s.state, SEV_INFO), f"state {old.state} -> {s.state}")
+        if s.armed != old.armed:
+            self._text(SEV_NOTICE, "armed" if s.armed else "disarmed")
+        if s.faults != old.faults:
+            for f in s.faults:
+                if f not in old.faults:
+                    self._text(SEV_CRITICAL, f"fault: {f}")
+            for f in old.faults:
+                if f not in s.faults:
+                    self._text(SEV_INFO, f"fault cleared: {f}")
+        if s.mcu_faults != old.mcu_faults and s.mcu_faults & ~old.mcu_faults:
+            self._text(SEV_CRITICAL, f"MCU fault bits 0x{s.mcu_faults:04x}")
+
+    def _send_slow(self, s: P.VehicleSnapshot, now: int) -> None:
+        c = self._conn.mav
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if s.armed else 0)
+        status = P.SYSTEM_STATUS.get(s.state, P.MAV_STATE_ACTIVE if s.armed else P.MAV_STATE_STANDBY)
+        c.heartbeat_send(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_GENERIC, base,
+                         P.state_number(s.state), status)
+        st = self.stats()
+        c.sys_status_send(P.SENSORS_ALL, P.SENSORS_ALL, P.sensor_health(s), 0,
+                          _u16(s.battery_mv) if s.battery_mv > 0 else 65535, -1, -1, 0,
+                          _u16(st["rx_bad_data"] + st["rx_truncated"]), _u16(s.mcu_crc_errors),
+                          _u16(s.mcu_length_errors), _u16(s.mcu_unknown_types), _u16(s.mcu_watchdog_trips))
+        t = self._boot_ms(now)
+        for name, value in (("MCU_STATE", s.mcu_state), ("MCU_FAULTS", s.mcu_faults),
+                            ("MCU_CRC", s.mcu_crc_errors), ("MCU_LEN", s.mcu_length_errors),
+                            ("MCU_UNK", s.mcu_unknown_types), ("MCU_STALE", s.mcu_stale_seq),
+                            ("MCU_WDOG", s.mcu_watchdog_trips),
+                            ("GCS_RXERR", st["rx_bad_data"] + st["rx_truncated"]),
+                            ("SIG_NOSIG", st["unsigned_refused"]), ("SIG_BAD", st["badsig_refused"]),
+                            ("SIG_REPLAY", st["replay_refused"])):
+            c.named_value_int_send(t, name.encode(), _i32(value))
+
+    def _send_fast(self, s: P.VehicleSnapshot, now: int) -> None:
+        c, t = self._conn.mav, self._boot_ms(now)
+        for name, value in (("LINE_ANG", s.line_angle_deg), ("STEER", s.steering_deg),
+                            ("CURV", s.curvature), ("SPEED", s.speed_m_s),
+                            ("LINE_FOUND", s.line_found_ratio), ("JITTER_US", s.loop_jitter_us)):
+            c.named_value_float_send(t, name.encode(), float(value))
+
+    def _send_autopilot_version(self) -> None:
+        caps = mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+        self._conn.mav.autopilot_version_send(caps, 0, 0, 0, 0, bytes(8), bytes(8), bytes(8), 0, 0, 0)
+
+    def _text(self, severity: int, text: str) -> None:
+        """STATUSTEXT; texts over 50 bytes go as MAVLink 2 chunks (same id, rising chunk_seq)."""
+        data = text.encode("utf-8", "replace")
+        if len(data) <= STATUSTEXT_LEN:
+            self._conn.mav.statustext_send(severity, data, 0, 0)
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [data[i:i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)]
+        if len(chunks[-1]) == STATUSTEXT_LEN:
+            chunks.append(b"")        # the reader needs a short (NUL-terminated) last chunk
+        for seq, chunk in enumerate(chunks):
+            self._conn.mav.statustext_send(severity, chunk, self._text_id, seq)
+
+    def _notice(self, key: str, severity: int, text: str) -> None:
+        now = time.monotonic_ns()
+        if now - self._notice_at.get(key, -NOTICE_PERIOD_NS) >= NOTICE_PERIOD_NS:
+            self._notice_at[key] = now
+            self._text(severity, text)
+
+    def _boot_ms(self, now: int) -> int:
+        return ((now - self._t0) // 1_000_000) & 0xFFFFFFFF
+
+
+def _pid(raw: Any) -> str:
+    if isinstance(raw, (bytes, bytearray)):
+        raw = raw.decode("ascii", "replace")
+    return raw.rstrip("\x00").strip()
+
+
+def _u16(v: int) -> int:
+    return max(0, min(65535, int(v)))
+
+
+def _i32(v: int) -> int:
+    return max(-2**31, min(2**31 - 1, int(v)))
+
+
+__all__ = ["GcsLink", "GcsError", "label"]

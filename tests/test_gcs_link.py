@@ -1,0 +1,159 @@
+"""The ground-station link end to end: a pymavlink GCS on loopback UDP, the link, a vehicle double."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from firmware.gcs import GcsLink
+from firmware.gcs.port import MODE_NUMBERS, SENSOR_BATTERY, SENSOR_CAMERA, SENSOR_LINK, SENSOR_MCU, STATE_NUMBERS
+from tests.test_gcs_support import Gcs, VehicleDouble, gcs_config, mav, wait_until
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def rig(tmp_path):
+    cfg, overlay = gcs_config(tmp_path)
+    vehicle = VehicleDouble()
+    link = GcsLink(cfg, vehicle, overlay=overlay).start()
+    gcs = Gcs(link)
+    yield link, vehicle, gcs
+    gcs.close()
+    link.stop()
+    assert link.stats()["internal_errors"] == 0
+
+
+def test_appears_as_ground_rover_and_arm_sets_the_armed_flag(rig):
+    link, vehicle, gcs = rig
+    hb = gcs.connect()
+    assert hb is not None, "no HEARTBEAT from the vehicle"
+    assert hb.type == mav.MAV_TYPE_GROUND_ROVER and hb.autopilot == mav.MAV_AUTOPILOT_GENERIC
+    assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.custom_mode == STATE_NUMBERS["READY"]
+    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    ack = gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+    assert ack.target_system == 255 and ack.target_component == 190
+    assert vehicle.count("arm") == 1
+    hb = gcs.recv("HEARTBEAT", lambda m: m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, timeout=3)
+    assert hb is not None, "armed flag never appeared in HEARTBEAT"
+    assert gcs.text(lambda t: t == "armed") is not None
+    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM).result == mav.MAV_RESULT_ACCEPTED
+    assert gcs.recv("HEARTBEAT", lambda m: not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED, 3) is not None
+
+
+def test_refused_arm_is_denied_with_the_reason(rig):
+    link, vehicle, gcs = rig
+    vehicle.arm_refusal = "camera missing"
+    gcs.connect()
+    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM).result == mav.MAV_RESULT_DENIED
+    assert gcs.text(lambda t: "camera missing" in t) is not None
+    assert not vehicle.armed
+
+
+def test_modes_and_unsupported_commands(rig):
+    link, vehicle, gcs = rig
+    gcs.connect()
+    for name in ("HOLD", "FOLLOW_LINE", "MANUAL"):
+        gcs.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MODE_NUMBERS[name])
+        assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+        assert vehicle.calls[-1] == ("mode", name)
+    hb = gcs.recv("HEARTBEAT", lambda m: m.custom_mode == STATE_NUMBERS["MANUAL"], 3)
+    assert hb is not None
+    gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 7)          # not one of ours
+    assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_DENIED
+    assert gcs.text(lambda t: "unknown mode 7" in t) is not None
+    gcs.command(mav.MAV_CMD_NAV_TAKEOFF)
+    assert gcs.ack(mav.MAV_CMD_NAV_TAKEOFF).result == mav.MAV_RESULT_UNSUPPORTED
+    n = len(vehicle.calls)
+    gcs.m.mav.command_long_send(42, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM, timeout=1.0) is None   # another system's
+    assert len(vehicle.calls) == n
+
+
+def test_telemetry_sys_status_and_named_values(rig):
+    link, vehicle, gcs = rig
+    gcs.connect()
+    st = gcs.recv("SYS_STATUS")
+    assert st.voltage_battery == 7400
+    for bit in (SENSOR_CAMERA, SENSOR_LINK, SENSOR_MCU, SENSOR_BATTERY):
+        assert st.onboard_control_sensors_present & bit and st.onboard_control_sensors_health & bit
+    assert st.errors_count1 == 3 and st.errors_count4 == 1
+    seen: dict[str, list[float]] = {}
+    end = time.monotonic() + 2.0
+    while time.monotonic() < end:
+        m = gcs.recv(["NAMED_VALUE_FLOAT", "NAMED_VALUE_INT"], timeout=0.5)
+        if m is not None:
+            seen.setdefault(m.name, []).append(m.value)
+    assert seen["LINE_ANG"][-1] == pytest.approx(12.5) and seen["LINE_FOUND"][-1] == pytest.approx(0.9)
+    assert seen["JITTER_US"][-1] == pytest.approx(150.0) and seen["CURV"][-1] == pytest.approx(0.8)
+    assert seen["MCU_CRC"][-1] == 3 and seen["MCU_WDOG"][-1] == 1
+    # ~10 Hz fast values vs 1 Hz counters over 2 s (generous bounds)
+    assert len(seen["LINE_ANG"]) >= 10 and 1 <= len(seen["MCU_CRC"]) <= 4
+    # a fault and its clearing become STATUSTEXT
+    vehicle.faults = ("CAMERA_LOST",)
+    assert gcs.text(lambda t: t == "fault: CAMERA_LOST") is not None
+    st = gcs.recv("SYS_STATUS", lambda m: not m.onboard_control_sensors_health & SENSOR_MCU, 3)
+    assert st is not None
+    vehicle.faults = ()
+    assert gcs.text(lambda t: t == "fault cleared: CAMERA_LOST") is not None
+
+
+def test_manual_control_reaches_the_vehicle_and_times_out(rig):
+    link, vehicle, gcs = rig
+    gcs.connect()
+    for _ in range(5):
+        gcs.m.mav.manual_control_send(1, 600, -250, 500, 0, 0)
+        time.sleep(0.05)
+    assert wait_until(lambda: len(vehicle.manual) >= 5)
+    speed, steer, t_last = vehicle.manual[4]
+    assert (speed, steer) == (pytest.approx(0.6), pytest.approx(-0.25))
+    # no more MANUAL_CONTROL: after manual_timeout_s (0.5 s) a zero command follows
+    assert wait_until(lambda: vehicle.manual[-1][:2] == (0.0, 0.0), timeout=3)
+    assert (vehicle.manual[-1][2] - t_last) / 1e9 >= 0.5
+    assert link.stats()["manual_timeouts"] == 1
+    assert gcs.text(lambda t: "MANUAL_CONTROL timeout" in t) is not None
+
+
+def test_gcs_heartbeat_failsafe_fires_after_timeout_when_required(tmp_path):
+    cfg, overlay = gcs_config(tmp_path, required=True, timeout_s=0.5, failsafe_action="stop")
+    vehicle = VehicleDouble()
+    with GcsLink(cfg, vehicle, overlay=overlay) as link:
+        gcs = Gcs(link)
+        gcs.connect()
+        for _ in range(10):               # heartbeats 0.1 s apart: no failsafe
+            gcs.heartbeat()
+            time.sleep(0.1)
+        assert vehicle.failsafes == []
+        last = time.monotonic()
+        gcs.heartbeat()
+        assert wait_until(lambda: vehicle.failsafes, timeout=5)
+        action, when = vehicle.failsafes[0]
+        assert action == "stop" and when - last >= 0.5
+        # heartbeats again: the failsafe stays latched (no second call, no automatic recovery)
+        for _ in range(5):
+            gcs.heartbeat()
+            time.sleep(0.1)
+        assert len(vehicle.failsafes) == 1
+        assert gcs.text(lambda t: "failsafe holds" in t) is not None
+        # an explicit mode change re-arms the failsafe; the next silence fires it again
+        gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["HOLD"])
+        assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+        assert wait_until(lambda: len(vehicle.failsafes) == 2, timeout=5)
+        assert link.stats()["gcs_failsafes"] == 2
+        gcs.close()
+
+
+def test_no_failsafe_when_not_required(tmp_path):
+    cfg, overlay = gcs_config(tmp_path, required=False, timeout_s=0.3)
+    vehicle = VehicleDouble()
+    with GcsLink(cfg, vehicle, overlay=overlay) as link:
+        gcs = Gcs(link)
+        gcs.connect()
+        time.sleep(1.0)
+        assert vehicle.failsafes == [] and link.stats()["gcs_failsafes"] == 0
+        gcs.close()
