@@ -102,8 +102,11 @@ class FastPipeline:
         if len(ranges) == 2:   # red: the hue wraps round 0, two ranges OR-ed
             cv2.inRange(self._hsv, ranges[1][0], ranges[1][1], dst=self._mask2)
             cv2.bitwise_or(self._mask, self._mask2, dst=self._mask)
-        n, _, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
-            self._mask, 8, cv2.CV_32S, _CCL, labels)
+        if cv2.countNonZero(self._mask) * self._cell_area < self._min_area:
+            n = 0   # too few samples for any blob to count: skip the labelling
+        else:
+            n, _, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
+                self._mask, 8, cv2.CV_32S, _CCL, labels)
         k = 1 + int(stats[1:, _AREA].argmax()) if n > 1 else 0
         area = float(stats[k, _AREA]) * self._cell_area if k else 0.0
         if not k or area < self._min_area:
@@ -111,7 +114,7 @@ class FastPipeline:
             if bands is not None:
                 bands.fill(np.nan)
             return 0
-        total = self._sums(labels, k, bands)
+        total = self._sums(self._mask if n == 2 else labels, k, bands)
         res.found = True
         res.cx = float(total[0] / total[1])
         res.cy = float(total[2] / total[1])
@@ -119,9 +122,15 @@ class FastPipeline:
         return k
 
     def _sums(self, labels: np.ndarray, k: int, bands: np.ndarray | None) -> np.ndarray:
-        """(Σx, count, Σy) over component k's samples in full-frame pixels; fills band centroids."""
-        cv2.compare(labels, k, cv2.CMP_EQ, dst=self._sel)
-        np.copyto(self._sel32, self._sel)            # 0/255: the scale cancels in every ratio
+        """(Σx, count, Σy) over component k's samples in full-frame pixels; fills band centroids.
+
+        `labels` may be the mask itself when component k is its only one (saves the compare).
+        """
+        if labels.dtype == np.uint8:
+            np.copyto(self._sel32, labels)
+        else:
+            cv2.compare(labels, k, cv2.CMP_EQ, dst=self._sel)
+            np.copyto(self._sel32, self._sel)        # 0/255: the scale cancels in every ratio
         tmp = self._tmp
         # np.dot with out= is the allocation-free product here (np.matmul and where= are not).
         np.dot(self._sel32, self._xo, out=self._rows)
