@@ -422,7 +422,8 @@ class Decoder:
 
     Frames of one feed() use distinct records from a pool (reused across feeds), so
     `list(dec.feed(data))` is safe; the pool is capped at POOL frames per feed, after which records
-    are reused in turn.
+    are reused in turn. Iterate each feed() to its end: bytes after an abandoned iteration are not
+    consumed.
     """
     POOL = 256
 

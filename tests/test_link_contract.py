@@ -6,15 +6,13 @@ uptime_ms) and generous wall-clock timeouts.
 """
 from __future__ import annotations
 
-import os
-import struct
 import time
 
 import pytest
 
 from firmware import protocol as P
 from firmware.config import load_config, replace
-from firmware.hal.link import Link, LinkError, LinkTimeout, open_link
+from firmware.hal.link import Link, LinkError, open_link
 from tests.hil_sim import mcu_runner
 from tests.hil_sim.mcu_runner import HostMcu
 

@@ -14,6 +14,11 @@ frames) and a frame backend (CAN: one CAN frame per message) fit equally:
 
 Hooks raise any exception in the backend's `IO_ERRORS` for I/O failures; the base turns those into
 the disconnected state (counted), never into an exception from `poll()` or a send.
+
+Every (re)open sends a HELLO_REQUEST (the MCU may have rebooted), and `hello` is None from a loss
+until the next HELLO, so the owner knows to `configure()` again. `counters.tx_bytes` counts every
+byte a backend put on the wire, including what it writes at open (the serial backend leads with
+one 0x00), so it can serve as the simulator's `link_rx_total`.
 """
 from __future__ import annotations
 
@@ -166,7 +171,8 @@ class Link:
             self._next_try_ns = now_ns + int(self._delay_s * 1e9)
             self._delay_s = min(self._delay_s * 2.0, self.cfg.reconnect_max_s)
             return
-        self.counters.reconnects += 1
+        if self.connected:
+            self.counters.reconnects += 1
 
     @property
     def next_retry_ns(self) -> int:
