@@ -5,8 +5,7 @@ syscalls per phase: one write per phase, a read that returns the moment the ACK 
 flushes or port reconfiguration on the way.
 
 A lost or corrupted byte leaves the ROM waiting for bytes we think we sent (it has no timeout).
-`resync` feeds it single 0xFF bytes until it answers NACK: then it waits for a fresh command. 0xFF
-is chosen because, if the filler ever completes a WRITE, writing 0xFF leaves flash unchanged.
+`resync` feeds it 0xFF bytes until it is waiting for a fresh command again (see there).
 Transient failures are retried a bounded number of times; a NACK that persists is reported.
 """
 from __future__ import annotations
@@ -33,8 +32,8 @@ CMD_TIMEOUT_S = 1.0
 SECTOR_ERASE_S = 5.0
 MASS_ERASE_S = 35.0
 RETRIES = 5
-RESYNC_FILLERS = 300       # > the longest command tail (a 256-byte WRITE: 258 bytes)
-RESYNC_WAIT_S = 0.01
+RESYNC_BURST = 260         # > the longest command tail (a 256-byte WRITE: 258 bytes)
+RESYNC_WAIT_S = 0.1
 
 T = TypeVar("T")
 
@@ -108,16 +107,29 @@ class Session:
         return data
 
     def resync(self) -> bool:
-        """Feed 0xFF one byte at a time until the ROM NACKs (it then waits for a command)."""
-        wait = RESYNC_WAIT_S + 2 * self.port.byte_time
-        for _ in range(RESYNC_FILLERS):
+        """Bring the ROM back to waiting for a command; False if it answers nothing at all.
+
+        A burst of 0xFF longer than any command tail completes whatever it was waiting for (NACK:
+        no valid command or checksum can be made of 0xFF bytes, and a WRITE of 0xFF changes no
+        flash); the rest of the burst is taken as bad commands, two bytes per NACK. The ROM then
+        holds at most one odd byte, which single fillers flush out with one more NACK."""
+        bt = self.port.byte_time
+        self.port.write(b"\xff" * RESYNC_BURST)
+        if not self.port.read(1, RESYNC_WAIT_S + 2 * RESYNC_BURST * bt):
+            return False
+        self._drain()
+        for _ in range(3):
             self.port.write(b"\xff")
-            answer = self.port.read(1, wait)
+            answer = self.port.read(1, RESYNC_WAIT_S + 2 * bt)
             if answer and answer[0] == NACK:
-                time.sleep(0.01)
-                self.port.flush_input()
+                self._drain()
                 return True
         return False
+
+    def _drain(self) -> None:
+        """Read until the line has been quiet for a moment (stray NACKs from a resync)."""
+        while self.port.read(256, 0.02):
+            pass
 
     def retrying(self, action: Callable[[], T], what: str) -> T:
         """Run `action`, resynchronising and retrying after a transient failure."""
