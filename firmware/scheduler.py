@@ -168,9 +168,9 @@ class Scheduler:
         pacing = self.pacing
         now = clock.now_ns()
         self.started_ns = now
-        for t in self.tasks:
-            t.next_ns = now
         deadline = now + period
+        for t in self.tasks:
+            t.next_ns = deadline                # every task's first run is on the first tick
         ran = 0
         while not self.stop:
             if pacing == "timer":

@@ -1,0 +1,243 @@
+"""The vehicle state machine, tick by tick: every transition and what it commands."""
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from firmware import protocol as P
+from firmware import vehicle_state as VS
+from firmware.config import load_config, replace
+
+MS = 1_000_000
+
+
+def machine(**loop):
+    cfg = load_config()
+    cfg = replace(cfg, "loop", **{"auto_arm": False, "line_lost_timeout_s": 0.5,
+                                  "line_lost_speed_factor": 0.5, "reacquire_frames": 3, **loop})
+    seen = []
+    sm = VS.VehicleStateMachine(cfg.loop, on_transition=lambda o, n, w, c, t: seen.append(
+        (VS.STATE_NAMES[o], VS.STATE_NAMES[n], VS.WHY_NAMES[w])))
+    return sm, seen
+
+
+class World:
+    """This tick's facts; `tick()` advances 10 ms and steps the machine."""
+
+    def __init__(self, sm) -> None:
+        self.sm = sm
+        self.t = 0
+        self.found = True
+        self.new_frame = True
+        self.camera_ok = True
+        self.link_ok = True
+        self.booted = True
+        self.version_ok = True
+        self.mcu_state = P.STATE_DISARMED
+        self.mcu_faults = 0
+
+    def tick(self, n: int = 1) -> int:
+        acts = 0
+        for _ in range(n):
+            self.t += 10 * MS
+            act = self.sm.step(self.t, self.new_frame, self.found, self.camera_ok, self.link_ok,
+                               self.booted, self.version_ok, self.mcu_state, self.mcu_faults)
+            if act & VS.ACT_ARM:
+                self.mcu_state = P.STATE_ARMED         # the MCU accepts
+            if act & VS.ACT_DISARM and self.mcu_state == P.STATE_ARMED:
+                self.mcu_state = P.STATE_DISARMED
+            acts |= act
+        return acts
+
+
+def armed_world(**loop):
+    sm, seen = machine(**loop)
+    w = World(sm)
+    w.tick()
+    assert sm.state == VS.READY
+    sm.request_arm()
+    assert w.tick() & VS.ACT_ARM
+    w.tick()
+    assert sm.state == VS.FOLLOWING
+    return sm, seen, w
+
+
+def test_boot_waits_for_the_mcu_then_ready_and_never_arms_by_itself():
+    sm, seen = machine()
+    w = World(sm)
+    w.booted = False
+    w.tick(5)
+    assert sm.state == VS.BOOT and sm.speed_factor == 0.0
+    w.booted = True
+    acts = w.tick(100)
+    assert sm.state == VS.READY
+    assert not acts & VS.ACT_ARM                       # auto_arm off: a request is needed
+    assert seen == [("BOOT", "READY", "booted")]
+
+
+def test_auto_arm_arms_once_ready():
+    sm, seen = machine(auto_arm=True)
+    w = World(sm)
+    w.tick(200)
+    assert sm.state == VS.FOLLOWING
+    assert [s[1] for s in seen] == ["READY", "ARMING", "FOLLOWING"]
+
+
+def test_arm_without_the_line_waits_stopped_then_follows_after_reacquire_frames():
+    sm, seen = machine()
+    w = World(sm)
+    w.found = False
+    w.tick()
+    sm.request_arm()
+    w.tick(2)
+    assert sm.state == VS.STOPPED and sm.speed_factor == 0.0
+    w.found = True
+    w.tick(2)
+    assert sm.state == VS.STOPPED                      # 2 < reacquire_frames
+    w.tick()
+    assert sm.state == VS.FOLLOWING and sm.speed_factor == 1.0
+
+
+def test_line_lost_holds_curvature_at_reduced_speed_then_stops_then_recovers():
+    sm, seen, w = armed_world()
+    w.found = False
+    w.tick()
+    assert sm.state == VS.LINE_LOST
+    assert sm.speed_factor == 0.5 and sm.hold_curvature
+    w.tick(40)                                         # 0.41 s < 0.5 s
+    assert sm.state == VS.LINE_LOST
+    w.tick(10)
+    assert sm.state == VS.STOPPED and sm.speed_factor == 0.0
+    w.found = True
+    w.tick(2)
+    assert sm.state == VS.STOPPED
+    w.tick()
+    assert sm.state == VS.FOLLOWING
+    names = [s[2] for s in seen]
+    assert names[-3:] == ["line lost", "line lost too long", "line seen"]
+
+
+def test_line_lost_recovers_directly_when_seen_again_in_time():
+    sm, seen, w = armed_world()
+    w.found = False
+    w.tick(5)
+    w.found = True
+    w.tick(3)
+    assert sm.state == VS.FOLLOWING
+    assert seen[-1] == ("LINE_LOST", "FOLLOWING", "line seen")
+
+
+def test_line_lost_counts_frames_not_ticks():
+    sm, seen, w = armed_world(reacquire_frames=2)
+    w.found = False
+    w.tick()
+    w.found = True
+    w.tick()                                           # one frame with the line
+    w.new_frame = False
+    w.tick(10)                                         # ticks without a new frame do not count
+    assert sm.state == VS.LINE_LOST
+    w.new_frame = True
+    w.tick()
+    assert sm.state == VS.FOLLOWING
+
+
+@pytest.mark.parametrize("cause,fact", [("camera", "camera_ok"), ("link", "link_ok")])
+def test_camera_or_link_loss_faults_with_zero_speed_and_disarm(cause, fact):
+    sm, seen, w = armed_world()
+    setattr(w, fact, False)
+    acts = w.tick()
+    assert sm.state == VS.FAULT and sm.speed_factor == 0.0
+    assert acts & VS.ACT_DISARM
+    assert sm.causes == (VS.CAUSE_CAMERA if cause == "camera" else VS.CAUSE_LINK)
+    w.tick(50)
+    assert sm.state == VS.FAULT
+    setattr(w, fact, True)
+    if cause == "link":
+        w.booted = False                               # the loop re-boots after a reconnect
+        w.tick()
+        assert sm.state == VS.BOOT
+        w.booted = True
+    w.tick()
+    assert sm.state == VS.READY                        # never straight back to driving
+    assert not w.tick(200) & VS.ACT_ARM
+
+
+def test_mcu_fault_waits_for_a_clear_request():
+    sm, seen, w = armed_world()
+    w.mcu_state, w.mcu_faults = P.STATE_FAULT, P.FAULT_COMMAND_TIMEOUT
+    w.tick()
+    assert sm.state == VS.FAULT and sm.causes == VS.CAUSE_MCU
+    assert not w.tick(300) & VS.ACT_CLEAR              # no auto clear without auto_arm
+    sm.request_clear()
+    assert w.tick() & VS.ACT_CLEAR
+    w.mcu_state, w.mcu_faults = P.STATE_DISARMED, 0
+    w.tick()
+    assert sm.state == VS.READY
+
+
+def test_auto_arm_clears_mcu_faults_but_never_an_estop():
+    sm, seen, w = armed_world(auto_arm=True)
+    w.mcu_state, w.mcu_faults = P.STATE_FAULT, P.FAULT_COMMAND_TIMEOUT
+    assert any(w.tick() & VS.ACT_CLEAR for _ in range(200))
+    w.mcu_state, w.mcu_faults = P.STATE_ESTOP, P.FAULT_ESTOP
+    assert not any(w.tick() & VS.ACT_CLEAR for _ in range(300))
+    assert sm.state == VS.FAULT
+
+
+def test_version_mismatch_in_boot_faults_and_never_arms():
+    sm, seen = machine(auto_arm=True)
+    w = World(sm)
+    w.booted, w.version_ok = False, False
+    acts = w.tick(300)
+    assert sm.state == VS.FAULT and sm.causes & VS.CAUSE_VERSION
+    assert not acts & VS.ACT_ARM
+
+
+def test_disarm_request_and_mcu_disarm_go_ready():
+    sm, seen, w = armed_world()
+    sm.request_disarm()
+    assert w.tick() & VS.ACT_DISARM
+    assert sm.state == VS.READY
+    sm.request_arm()
+    w.tick(2)
+    assert sm.state == VS.FOLLOWING
+    w.mcu_state = P.STATE_DISARMED                     # someone else disarmed the MCU
+    w.tick()
+    assert sm.state == VS.READY and seen[-1][2] == "MCU not armed"
+
+
+def test_arm_refused_times_out_back_to_ready():
+    sm, seen = machine()
+    w = World(sm)
+    w.tick()
+    sm.request_arm()
+    w.sm.step(w.t + 1, True, True, True, True, True, True, P.STATE_DISARMED, 0)
+    assert sm.state == VS.ARMING
+    for i in range(1, 150):                            # the MCU never arms
+        sm.step(w.t + i * 10 * MS, True, True, True, True, True, True, P.STATE_DISARMED, 0)
+    assert sm.state == VS.READY and seen[-1][2] == "MCU did not arm"
+
+
+def test_hold_mode_stops_while_armed_and_follow_resumes():
+    sm, seen, w = armed_world()
+    sm.request_mode("hold")
+    w.tick()
+    assert sm.state == VS.STOPPED and sm.speed_factor == 0.0
+    w.tick(50)
+    assert sm.state == VS.STOPPED
+    sm.request_mode("follow")
+    w.tick()
+    assert sm.state == VS.FOLLOWING
+    with pytest.raises(ValueError, match="unknown mode 'fly'"):
+        sm.request_mode("fly")
+
+
+def test_requests_from_another_thread_are_taken_by_the_next_tick():
+    sm, seen = machine()
+    w = World(sm)
+    w.tick()
+    t = threading.Thread(target=sm.request_arm)
+    t.start()
+    t.join()
+    assert w.tick() & VS.ACT_ARM
