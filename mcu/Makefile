@@ -71,7 +71,7 @@ $(B)/fuzz/fuzz_frames: fuzz/fuzz_frames.c $(CORE) board/testlib.c $(HDRS) Makefi
 ARCH     := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16
 STM_CFLAGS := $(ARCH) $(WARN) -Os -g -ffunction-sections -fdata-sections -ffreestanding \
               -fno-common -DBUILD_ID=0x$(STM_ID)u
-STM_LDFLAGS := $(ARCH) -T board/stm32f405.ld -nostartfiles --specs=nano.specs --specs=nosys.specs \
+STM_LDFLAGS := -T board/stm32f405.ld -nostartfiles --specs=nano.specs --specs=nosys.specs \
                -Wl,--gc-sections -Wl,-Map=$(B)/stm32f405/motor_ctrl.map -Wl,--print-memory-usage
 
 check-cross:

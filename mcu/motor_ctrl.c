@@ -51,6 +51,9 @@ typedef struct {
 
 static mc_t mc;
 
+/* The build id, as a named constant so tests can find it in an image (nm mc_build_id). */
+const uint32_t mc_build_id = (uint32_t)BUILD_ID;
+
 /* ---- outgoing frames ---------------------------------------------------------------------- */
 
 /* The one helper that builds and sends an outgoing frame. seq: PARAM_ACK echoes the request's. */
@@ -75,7 +78,7 @@ static void send_hello(void)
     p[1] = FW_MAJOR;
     p[2] = FW_MINOR;
     p[3] = FW_PATCH;
-    proto_put_u32(&p[4], (uint32_t)BUILD_ID);
+    proto_put_u32(&p[4], *(const volatile uint32_t *)&mc_build_id); /* kept in the image */
     p[8] = mc.board;
     p[9] = (uint8_t)params_get(P_DRIVE_TYPE);
     send_frame(MSG_HELLO, next_seq(), p, sizeof p);

@@ -15,6 +15,8 @@
 #define BUILD_ID 0u   /* the Makefile passes -DBUILD_ID=0x... */
 #endif
 
+extern const uint32_t mc_build_id;  /* = BUILD_ID, reported in HELLO */
+
 enum { ST_DISARMED = 0, ST_ARMED = 1, ST_STOPPING = 2, ST_FAULT = 3, ST_ESTOP = 4 };
 
 #define FAULT_COMMAND_TIMEOUT 0x0001u
