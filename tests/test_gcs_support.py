@@ -81,7 +81,9 @@ class VehicleDouble:
 
 def gcs_config(tmp_path: Path, **gcs: Any) -> tuple[Config, Path]:
     """The defaults plus an overlay enabling the link on a free loopback port, and that overlay."""
-    lines = ["# test overlay", "[gcs]", "enabled = true", 'url = "udpin:127.0.0.1:0"  # any free port']
+    lines = ["# test overlay", "[gcs]", "enabled = true"]
+    if "url" not in gcs:
+        lines.append('url = "udpin:127.0.0.1:0"  # any free port')
     for key, value in gcs.items():
         lines.append(f"{key} = " + (f'"{value}"' if isinstance(value, str) else
                                     str(value).lower() if isinstance(value, bool) else repr(value)))
