@@ -1,0 +1,115 @@
+"""MAVLink 2 signing: with a key set, only correctly signed, fresh frames command the vehicle."""
+from __future__ import annotations
+
+import hashlib
+import time
+
+import pytest
+
+from firmware.gcs import GcsLink
+from tests.test_gcs_support import Gcs, VehicleDouble, gcs_config, mav, wait_until
+
+pytestmark = pytest.mark.timeout(60)
+
+KEY = hashlib.sha256(b"ains test passphrase").digest()     # what `signing key <passphrase>` derives
+OTHER = hashlib.sha256(b"someone else").digest()
+
+
+@pytest.fixture
+def signed(tmp_path):
+    keyfile = tmp_path / "gcs.key"
+    keyfile.write_text(KEY.hex() + "\n")
+    cfg, overlay = gcs_config(tmp_path, key_file=str(keyfile))
+    vehicle = VehicleDouble()
+    link = GcsLink(cfg, vehicle, overlay=overlay).start()
+    clients: list[Gcs] = []
+
+    def client(key=None) -> Gcs:
+        c = Gcs(link, key=key)
+        clients.append(c)
+        return c
+
+    yield link, vehicle, client
+    for c in clients:
+        c.close()
+    link.stop()
+    assert link.stats()["internal_errors"] == 0
+
+
+ARM = (mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+
+def test_unsigned_arm_is_refused_and_counted(signed):
+    link, vehicle, client = signed
+    gcs = client()                 # no key
+    for _ in range(3):
+        gcs.heartbeat()
+        gcs.command(*ARM)
+        gcs.m.mav.manual_control_send(1, 500, 0, 0, 0, 0)
+        gcs.m.mav.param_set_send(1, 1, b"LOOP_SPEED", 2.0, mav.MAV_PARAM_TYPE_REAL32)
+    assert wait_until(lambda: link.stats()["unsigned_refused"] >= 12)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM, timeout=1.0) is None
+    assert vehicle.count("arm") == 0 and not vehicle.armed
+    assert vehicle.manual == [] and vehicle.params == []
+
+
+def test_wrongly_signed_arm_is_refused_and_counted(signed):
+    link, vehicle, client = signed
+    gcs = client(OTHER)
+    for _ in range(3):
+        gcs.heartbeat()
+        gcs.command(*ARM)
+    assert wait_until(lambda: link.stats()["badsig_refused"] >= 6)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM, timeout=1.0) is None
+    assert vehicle.count("arm") == 0 and not vehicle.armed
+
+
+def test_correctly_signed_arm_is_accepted_and_replay_refused(signed):
+    link, vehicle, client = signed
+    gcs = client(KEY)
+    hb = gcs.connect()
+    assert hb is not None
+    # our telemetry is signed with the same key (the client verifies it)
+    assert gcs.m.mav.signing.goodsig_count > 0 and gcs.m.mav.signing.badsig_count == 0
+    frame = gcs.m.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    raw = bytes(frame.pack(gcs.m.mav))               # signed with the next timestamp
+    assert raw[2] & 0x01                              # incompat flag: signed
+    gcs.m.write(raw)
+    ack = gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED and vehicle.armed
+    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM).result == mav.MAV_RESULT_ACCEPTED
+    assert not vehicle.armed
+    replays = link.stats()["replay_refused"]
+    gcs.m.write(raw)                                  # the captured ARM, byte for byte
+    assert wait_until(lambda: link.stats()["replay_refused"] == replays + 1)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM, timeout=1.0) is None
+    assert vehicle.count("arm") == 1 and not vehicle.armed
+    # the genuine GCS is not locked out by the refused replay
+    gcs.command(*ARM)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM).result == mav.MAV_RESULT_ACCEPTED
+
+
+def test_forged_future_timestamp_does_not_lock_out_the_real_gcs(signed):
+    """pymavlink's own check stores a stream's timestamp before checking the signature."""
+    link, vehicle, client = signed
+    gcs = client(KEY)
+    assert gcs.connect() is not None
+    forger = client(OTHER)
+    forger.m.mav.signing.link_id = gcs.m.mav.signing.link_id      # same stream id as the real GCS
+    forger.m.mav.signing.timestamp = gcs.m.mav.signing.timestamp + 10 ** 9
+    forger.command(*ARM)
+    assert wait_until(lambda: link.stats()["badsig_refused"] >= 1)
+    gcs.command(*ARM)
+    ack = gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
+
+
+def test_unsigned_telemetry_peers_get_nothing(signed):
+    """Only a peer that sent a correctly signed frame is added to the udpin client list."""
+    link, vehicle, client = signed
+    gcs = client()
+    for _ in range(3):
+        gcs.heartbeat()
+        time.sleep(0.1)
+    assert gcs.recv("HEARTBEAT", timeout=1.5) is None
