@@ -33,10 +33,8 @@ READY_TIMEOUT_S = 30.0
 def exposure(workdir: Path) -> float:
     """`systemd-analyze security --offline=true` overall exposure of the unit install renders."""
     unit = workdir / "ains.service"
-    unit.write_text(install.render_unit(
-        install.TEMPLATE.read_text(), python=PurePosixPath(install._venv_python()),
-        workdir=PurePosixPath(install.CHECKOUT), user="ains",
-        overlay=PurePosixPath("/etc/ains/config.toml"), source=install.TEMPLATE))
+    unit.write_text(install.checkout_unit(
+        install.Target(root=Path("/"), user="ains", config_dir=PurePosixPath("/etc/ains"))))
     out = subprocess.run(["systemd-analyze", "security", "--offline=true", "--no-pager", str(unit)],
                          capture_output=True, text=True, timeout=60).stdout
     m = re.search(r"Overall exposure level for \S+: ([0-9.]+)", out)

@@ -99,6 +99,11 @@ def _venv_python() -> Path:
     return python
 
 
+def _base_prefix() -> Path:
+    """The installation the venv's interpreter comes from (its libraries load from there)."""
+    return Path(sys.base_prefix).resolve()
+
+
 def _run(argv: list[str]) -> None:
     try:
         proc = subprocess.run(argv, capture_output=True, text=True)
@@ -115,14 +120,23 @@ def _systemd_running(t: Target) -> bool:
 
 # ---- the unit ------------------------------------------------------------------------------------
 
+def _hidden(path: PurePosixPath) -> bool:
+    return any(path.is_relative_to(h) for h in HOME_PREFIXES)
+
+
 def render_unit(template: str, *, python: PurePosixPath, workdir: PurePosixPath, user: str,
-                overlay: PurePosixPath, source: Path) -> str:
-    """The template with this checkout's paths, the user and the overlay filled in."""
-    for path in (python, workdir, overlay):
-        if re.search(r"\s", str(path)):
+                overlay: PurePosixPath, source: Path, base_prefix: PurePosixPath | None = None) -> str:
+    """The template with this checkout's paths, the user and the overlay filled in.
+
+    `base_prefix` is where the venv's own interpreter lives (a pyenv under /root, say): like the
+    checkout, it is bound back into the service when ProtectHome= would hide it.
+    """
+    for path in (python, workdir, overlay, base_prefix):
+        if path is not None and re.search(r"\s", str(path)):
             raise InstallError(f"{path}: path holds whitespace, which systemd would split; "
                                "clone to a path without spaces (e.g. /opt/ains)")
-    hidden = [p for p in (workdir, python.parent) if any(p.is_relative_to(h) for h in HOME_PREFIXES)]
+    needed = [workdir, python.parent] + ([base_prefix] if base_prefix is not None else [])
+    hidden = [p for p in needed if _hidden(p)]
     binds = sorted({str(p) for p in hidden if not any(p != q and p.is_relative_to(q) for q in hidden)})
     out = [MARKER + f" from {source}"]
     for line in template.splitlines():
@@ -142,6 +156,14 @@ def render_unit(template: str, *, python: PurePosixPath, workdir: PurePosixPath,
             line = "ProtectHome=tmpfs\nBindReadOnlyPaths=" + " ".join(binds)
         out.append(line)
     return "\n".join(out) + "\n"
+
+
+def checkout_unit(t: Target) -> str:
+    """The unit install writes for this checkout and its venv, as the target sees the paths."""
+    return render_unit(TEMPLATE.read_text(), python=t.as_target(_venv_python()),
+                       workdir=t.as_target(CHECKOUT), user=t.user,
+                       overlay=t.config_dir / OVERLAY_NAME, source=TEMPLATE,
+                       base_prefix=t.as_target(_base_prefix()))
 
 
 # ---- the overlay ---------------------------------------------------------------------------------
@@ -264,9 +286,7 @@ def plan_install(t: Target) -> list[Step]:
                           lambda: _write(overlay, text, 0o664, _gid(t, t.user)), t.live))
 
     python = _venv_python()
-    unit_text = render_unit(TEMPLATE.read_text(), python=t.as_target(python),
-                            workdir=t.as_target(CHECKOUT), user=t.user, overlay=overlay_t,
-                            source=TEMPLATE)
+    unit_text = checkout_unit(t)
     unit = t.host(UNIT_PATH)
     current = unit.read_text() if unit.exists() else None
     if current == unit_text:
@@ -354,14 +374,18 @@ def _access_warnings(t: Target) -> list[str]:
     if not t.live:
         return []
     out = []
-    for d in [*reversed(CHECKOUT.parents), CHECKOUT]:
-        try:
-            mode = d.stat().st_mode
-        except OSError:
-            continue
-        if not mode & 0o001:
-            out.append(f"warning: {d} is mode {mode & 0o777:04o}: user {t.user} cannot reach "
-                       f"{CHECKOUT}; clone to /opt/ains or `chmod o+x {d}`")
+    for target in (CHECKOUT, _base_prefix()):
+        # Under ProtectHome= the unit binds a path in /home or /root back onto an open tmpfs, so
+        # only the path itself counts there; elsewhere every directory on the way does.
+        way = [target] if _hidden(PurePosixPath(target)) else [*reversed(target.parents), target]
+        for d in way:
+            try:
+                mode = d.stat().st_mode
+            except OSError:
+                continue
+            if not mode & 0o001:
+                out.append(f"warning: {d} is mode {mode & 0o777:04o}: user {t.user} cannot reach "
+                           f"{target}; clone to /opt/ains or `chmod o+x {d}`")
     return out
 
 

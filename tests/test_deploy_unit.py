@@ -21,11 +21,9 @@ pytestmark = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze not ins
 @pytest.fixture
 def rendered(tmp_path: Path) -> Path:
     """The unit as install writes it: ExecStart is this checkout's venv python, which exists."""
-    text = install.render_unit(install.TEMPLATE.read_text(), python=PurePosixPath(install._venv_python()),
-                               workdir=PurePosixPath(install.CHECKOUT), user="ains",
-                               overlay=PurePosixPath("/etc/ains/config.toml"), source=install.TEMPLATE)
+    t = install.Target(root=Path("/"), user="ains", config_dir=PurePosixPath("/etc/ains"))
     path = tmp_path / "ains.service"
-    path.write_text(text)
+    path.write_text(install.checkout_unit(t))
     return path
 
 
@@ -106,3 +104,17 @@ def test_checkout_under_home_is_bound_back_read_only(tmp_path: Path) -> None:
     path = tmp_path / "ains.service"
     path.write_text(text.replace("/home/pi/ains/.venv/bin/python", str(install._venv_python()), 1))
     assert _analyze("verify", str(path)).returncode == 0
+
+
+def test_interpreter_under_root_is_bound_back_too() -> None:
+    """A venv made from a pyenv python in /root loads its libraries from there."""
+    text = install.render_unit(install.TEMPLATE.read_text(), python=PurePosixPath("/opt/ains/.venv/bin/python"),
+                               workdir=PurePosixPath("/opt/ains"), user="ains",
+                               overlay=PurePosixPath("/etc/ains/config.toml"), source=install.TEMPLATE,
+                               base_prefix=PurePosixPath("/root/.pyenv/versions/3.11.7"))
+    assert "ProtectHome=tmpfs\nBindReadOnlyPaths=/root/.pyenv/versions/3.11.7\n" in text
+    plain = install.render_unit(install.TEMPLATE.read_text(), python=PurePosixPath("/opt/ains/.venv/bin/python"),
+                                workdir=PurePosixPath("/opt/ains"), user="ains",
+                                overlay=PurePosixPath("/etc/ains/config.toml"), source=install.TEMPLATE,
+                                base_prefix=PurePosixPath("/usr"))
+    assert "ProtectHome=yes\n" in plain and "BindReadOnlyPaths" not in plain
