@@ -90,7 +90,7 @@ def test_template_is_rendered_only_where_meant(tmp_path: Path) -> None:
     assert text.startswith(install.MARKER)
     assert "ExecStart=/srv/a/.venv/bin/python -m firmware --overlay /etc/robot/config.toml" in text
     assert "User=robot\n" in text and "ReadWritePaths=/etc/robot\n" in text
-    assert "ProtectHome=yes\n" in text and "BindReadOnlyPaths" not in text
+    assert "\nProtectHome=yes\n" in text and not re.search(r"^BindReadOnlyPaths=", text, re.M)
     changed = set(text.splitlines()[1:]) ^ set(install.TEMPLATE.read_text().splitlines())
     assert {line.partition("=")[0] for line in changed} == {
         "ExecStart", "WorkingDirectory", "User", "ReadWritePaths", "Documentation"}
@@ -117,4 +117,4 @@ def test_interpreter_under_root_is_bound_back_too() -> None:
                                 workdir=PurePosixPath("/opt/ains"), user="ains",
                                 overlay=PurePosixPath("/etc/ains/config.toml"), source=install.TEMPLATE,
                                 base_prefix=PurePosixPath("/usr"))
-    assert "ProtectHome=yes\n" in plain and "BindReadOnlyPaths" not in plain
+    assert "\nProtectHome=yes\n" in plain and not re.search(r"^BindReadOnlyPaths=", plain, re.M)
