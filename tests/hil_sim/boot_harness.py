@@ -58,12 +58,21 @@ class BootSim:
             self._log_file.close()
 
 
-def run_flash(*args: str, timeout: float = 120, stdin: int | None = subprocess.DEVNULL
-              ) -> subprocess.CompletedProcess:
-    """tools/flash.py as a user runs it (a script, its own process), output captured."""
+def run_flash(*args: str, timeout: float = 120, stdin: int | None = subprocess.DEVNULL,
+              retry_busy: bool = True) -> subprocess.CompletedProcess:
+    """tools/flash.py as a user runs it (a script, its own process), output captured.
+
+    On a shared machine a pty number freed by one test is reused by the next pty anywhere, and
+    another suite's reconnecting serial link may open it through its stale symlink for a moment:
+    flash.py then (rightly) says the port is busy. `retry_busy` runs it again in that case."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.run([sys.executable, str(FLASH_PY), *args], cwd=ROOT, env=env, stdin=stdin,
-                          capture_output=True, text=True, timeout=timeout)
+    for attempt in range(4):
+        result = subprocess.run([sys.executable, str(FLASH_PY), *args], cwd=ROOT, env=env,
+                                stdin=stdin, capture_output=True, text=True, timeout=timeout)
+        if not (retry_busy and "is busy: another program" in result.stderr) or attempt == 3:
+            return result
+        time.sleep(1.0)
+    return result
 
 
 # A tiny Cortex-M4 program: vector table + code in flash, and initialised .data that runs in RAM

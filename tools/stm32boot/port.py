@@ -15,6 +15,7 @@ import serial
 from tools.stm32boot.errors import BootTimeout, PortError
 
 POLL_S = 0.02
+BUSY_RETRY_S = 1.0
 
 
 class Port:
@@ -27,7 +28,20 @@ class Port:
         self._ser: serial.Serial | None = None
 
     def open(self, rts: bool | None = None, dtr: bool | None = None) -> None:
-        """Open the port; `rts`/`dtr` are applied as it opens (no glitch on reset wiring)."""
+        """Open the port; `rts`/`dtr` are applied as it opens (no glitch on reset wiring).
+        A port found busy is retried for a moment: programs such as ModemManager briefly probe
+        newly plugged adapters."""
+        deadline = time.monotonic() + BUSY_RETRY_S
+        while True:
+            try:
+                self._open_once(rts, dtr)
+                return
+            except PortError as exc:
+                if "is busy" not in str(exc) or time.monotonic() >= deadline:
+                    raise
+                time.sleep(0.1)
+
+    def _open_once(self, rts: bool | None, dtr: bool | None) -> None:
         try:
             ser = serial.serial_for_url(
                 self.name, do_not_open=True, baudrate=self.baud, bytesize=8, stopbits=1,
