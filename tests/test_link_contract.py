@@ -6,6 +6,7 @@ uptime_ms) and generous wall-clock timeouts.
 """
 from __future__ import annotations
 
+import os
 import time
 
 import pytest
@@ -124,6 +125,8 @@ def test_arm_setpoints_and_telemetry_counters(link):
     ok0 = link.telemetry.frames_ok
     assert link.telemetry.state == P.STATE_DISARMED
     assert link.arm() >= 0
+    flags = []
+    link.observer = lambda t, s, p: flags.append(p[1]) if t == P.TELEMETRY else None
     sent = []
     pump(link, lambda: link.telemetry.state == P.STATE_ARMED and len(sent) >= 20,
          sending=lambda: sent.append(link.send_setpoint(200, 500)))
@@ -133,7 +136,7 @@ def test_arm_setpoints_and_telemetry_counters(link):
     assert t.state == P.STATE_ARMED and t.faults == 0
     assert t.frames_ok >= ok0 + 20
     assert t.battery_mv == 12000
-    assert t.flags & P.TELEM_FLAG_WATCHDOG_FED
+    assert any(f & P.TELEM_FLAG_WATCHDOG_FED for f in flags)   # (not every period: host jitter)
     assert t.out_a != 0 and t.out_b != 0                 # driving (no plant: wheels read zero)
     assert t.stale_seq == 0 and t.crc_errors == 0
     assert link.counters.tx_frames >= 22 and link.counters.rx_frames >= 1
@@ -219,6 +222,11 @@ def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
             pump(lk, lambda: lk.telemetry_count > 0)
             up0 = lk.telemetry.uptime_ms
             first.stop()                                  # the MCU goes away (USB unplug, crash)
+            # the path goes with it, as udev removes /dev/serial/by-id links on unplug (the host
+            # build leaves its symlink behind, and the dead pty's number can be reused by any
+            # other pty on the machine: reopening it would reach a stranger)
+            if os.path.lexists(first.link_path):
+                os.unlink(first.link_path)
             deadline = time.monotonic() + 5.0
             while lk.connected and time.monotonic() < deadline:
                 lk.poll()
