@@ -340,7 +340,8 @@ class VehicleLoop:
         if self._link_ok and connected and not ok:
             self.events.push(EV_LINK_STALE, (now - link.telemetry_ns) // 1_000_000, now)
         self._link_ok = ok
-        if connected and not self._booted and self._version_ok and now >= self._boot_retry_ns:
+        if connected and not self._booted and self._version_ok and self.sm.state == VS.BOOT \
+                and now >= self._boot_retry_ns:
             self._boot(now)
         state = link.telemetry.state
         if state != self._mcu_state and link.telemetry_count:

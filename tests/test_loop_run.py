@@ -1,0 +1,367 @@
+"""`python -m firmware` end to end: a replay camera (folders of synthetic frames) and the real host
+build of the MCU program on a pty. Each test drives the state machine through transitions and reads
+what the loop logged (one line per event) and what the MCU reports.
+
+The version-mismatch test uses a small fake MCU on a pty (a test double of a wrongly flashed MCU).
+"""
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+
+from firmware import protocol as P
+from firmware.config import load_config, replace
+from firmware.hal.link import open_link
+from tests.hil_sim.mcu_runner import HostMcu, build
+from tests.synth_frames import line_frame
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(120)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _mcu_binary():
+    build("host")
+
+
+def make_frames(d: Path, pattern: str, w: int = 640, h: int = 480) -> Path:
+    """A replay folder: one image per character, 'L' = a line, '.' = bare floor."""
+    d.mkdir(parents=True, exist_ok=True)
+    for i, c in enumerate(pattern):
+        scene = line_frame(w, h, offset=20.0 * ((i % 7) - 3)) if c == "L" else \
+            line_frame(w, h, line=False)
+        cv2.imwrite(str(d / f"{i:05d}.png"), scene.frame)
+    return d
+
+
+def write_config(path: Path, frames: Path | str, port: str, camera: dict | None = None,
+                 loop: dict | None = None, link: dict | None = None) -> Path:
+    sections = {
+        "camera": {"backend": "replay", "replay_path": str(frames), "fps": 30, **(camera or {})},
+        "link": {"port": port, "hello_timeout_s": 2.0, "link_timeout_ms": 1000, **(link or {})},
+        "loop": {"controller": "paper", "auto_arm": True, "rate_hz": 100.0,
+                 "status_period_s": 0.5, "line_lost_timeout_s": 0.3, **(loop or {})},
+    }
+    lines = []
+    for name, table in sections.items():
+        lines.append(f"[{name}]")
+        for k, v in table.items():
+            if isinstance(v, bool):
+                v = "true" if v else "false"
+            elif isinstance(v, str):
+                v = '"%s"' % v
+            lines.append(f"{k} = {v}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+class LoopProc:
+    """`python -m firmware` as a child; its stderr lines collected by a thread."""
+
+    def __init__(self, config: Path, *extra: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "firmware", "--config", str(config), *extra], cwd=REPO,
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: list[str] = []
+        self._q: queue.Queue[str] = queue.Queue()
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line.rstrip("\n"))
+            self._q.put(line)
+
+    def wait_for(self, text: str, timeout: float = 30.0, after: int = 0) -> int:
+        """Index of the first line (from `after`) containing text; fails after timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for i in range(after, len(self.lines)):
+                if text in self.lines[i]:
+                    return i
+            if time.monotonic() > deadline or (self.proc.poll() is not None and self._q.empty()
+                                               and not self._t.is_alive()):
+                raise AssertionError(f"no {text!r} in the loop's log:\n" + "\n".join(self.lines))
+            try:
+                self._q.get(timeout=0.05)
+            except queue.Empty:
+                pass
+
+    def finish(self, timeout: float = 60.0) -> int:
+        try:
+            rc = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+        self._t.join(5)
+        return rc
+
+    def log(self) -> str:
+        return "\n".join(self.lines)
+
+    def transitions(self) -> list[str]:
+        return [ln.split("state ", 1)[1] for ln in self.lines if " state " in ln and "->" in ln
+                and "mcu:" not in ln]
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+@pytest.fixture
+def mcu(tmp_path):
+    with HostMcu(tmp_path / "mcu", plant=False) as m:
+        yield m
+
+
+def _mkdir(p: Path) -> Path:
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def read_mcu(port: str, seconds: float = 0.5) -> P.Telemetry:
+    """Open the MCU's link ourselves (after the loop exited) and return fresh telemetry."""
+    link = open_link(replace(load_config(), "link", port=port).link)
+    try:
+        n0 = link.telemetry_count
+        deadline = time.monotonic() + 5.0
+        while link.telemetry_count < n0 + 3 and time.monotonic() < deadline:
+            link.poll()
+            time.sleep(0.01)
+        assert link.telemetry_count >= n0 + 3, "no telemetry from the MCU"
+        return link.telemetry
+    finally:
+        link.close()
+
+
+def test_follow_line_lost_recover_and_stop(tmp_path, mcu):
+    # 1 s line, 0.17 s gap (< line_lost_timeout: straight back), 1 s line, 1 s gap (stops), line
+    frames = make_frames(tmp_path / "f", "L" * 30 + "." * 5 + "L" * 30 + "." * 30 + "L" * 40)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, camera={"replay_loop": False})
+    lp = LoopProc(cfg, "--max-ticks", "420")
+    assert lp.finish() == 0, lp.log()
+    t = lp.transitions()
+    want = ["BOOT -> READY (booted)", "READY -> ARMING (arm requested)",
+            "ARMING -> FOLLOWING (MCU armed)", "FOLLOWING -> LINE_LOST (line lost)",
+            "LINE_LOST -> FOLLOWING (line seen)", "FOLLOWING -> LINE_LOST (line lost)",
+            "LINE_LOST -> STOPPED (line lost too long)", "STOPPED -> FOLLOWING (line seen)"]
+    assert t[:len(want)] == want, lp.log()
+    following = [ln for ln in lp.lines if "status: state=FOLLOWING" in ln and "mcu=ARMED" in ln]
+    assert following, lp.log()
+    assert any("out=0/0" not in ln for ln in following)          # the MCU drove the motors
+    assert "zero speed and DISARM sent (MCU DISARMED)" in lp.log()
+
+
+def test_camera_loss_faults_with_zero_speed_then_reopens(tmp_path, mcu):
+    frames = make_frames(tmp_path / "f", "L" * 30)                # 1 s, then it stops
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, camera={"replay_loop": False})
+    lp = LoopProc(cfg, "--max-ticks", "2000")
+    try:
+        lp.wait_for("ARMING -> FOLLOWING")
+        i = lp.wait_for("no frame for")
+        ms = int(lp.lines[i].split("no frame for ")[1].split(" ms")[0])
+        assert 100 <= ms < 1000                                   # frame_timeout_ms = 100
+        j = lp.wait_for("FOLLOWING -> FAULT (fault): camera", after=0)
+        lp.wait_for("mcu: DISARM sent", after=j)
+        k = lp.wait_for("reopened", after=j)
+        lp.wait_for("FAULT -> READY (faults cleared)", after=k)
+        lp.wait_for("ARMING -> FOLLOWING", after=k)               # auto_arm drives again
+    finally:
+        lp.proc.send_signal(signal.SIGTERM)
+    assert lp.finish() == 0, lp.log()
+
+
+def test_link_loss_reconnects_and_boots_again(tmp_path):
+    frames = make_frames(tmp_path / "f", "L" * 20)
+    work = _mkdir(tmp_path / "mcu")
+    first = HostMcu(work, plant=False).start()
+    cfg = write_config(tmp_path / "c.toml", frames, first.link_path,
+                       link={"reconnect_min_s": 0.05, "reconnect_max_s": 0.4})
+    lp = LoopProc(cfg, "--max-ticks", "4000")
+    second = None
+    try:
+        lp.wait_for("ARMING -> FOLLOWING")
+        first.stop()                                              # the serial port disappears
+        i = lp.wait_for("link: lost")
+        lp.wait_for("FAULT (fault): link", after=i - 3)
+        time.sleep(0.5)                                           # a few failed reconnects
+        second = HostMcu(work, plant=False).start()
+        j = lp.wait_for("reconnected", after=i)
+        lp.wait_for("FAULT -> BOOT (link back: boot again)", after=i)
+        lp.wait_for("HELLO from the MCU", after=j)
+        lp.wait_for("BOOT -> READY", after=j)
+        lp.wait_for("ARMING -> FOLLOWING", after=j)
+        lp.proc.send_signal(signal.SIGTERM)
+        assert lp.finish() == 0, lp.log()
+        tel = read_mcu(second.link_path)
+        assert tel.state == P.STATE_DISARMED
+    finally:
+        lp.kill()
+        first.stop()
+        if second is not None:
+            second.stop()
+
+
+def test_mcu_fault_stops_logs_and_clears(tmp_path, mcu):
+    frames = make_frames(tmp_path / "f", "L" * 20)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path)
+    lp = LoopProc(cfg, "--max-ticks", "4000")
+    try:
+        lp.wait_for("ARMING -> FOLLOWING")
+        n = len(lp.lines)
+        os.kill(lp.proc.pid, signal.SIGSTOP)                      # the computer stalls: the MCU's
+        time.sleep(0.8)                                           # command watchdog trips
+        os.kill(lp.proc.pid, signal.SIGCONT)
+        i = lp.wait_for("mcu: fault COMMAND_TIMEOUT", after=n)
+        lp.wait_for("-> FAULT (fault): mcu fault", after=n)
+        j = lp.wait_for("CLEAR_FAULTS sent", after=i)
+        lp.wait_for("FAULT -> READY (faults cleared)", after=j)
+        lp.wait_for("ARMING -> FOLLOWING", after=j)
+    finally:
+        lp.proc.send_signal(signal.SIGCONT)
+        lp.proc.send_signal(signal.SIGTERM)
+    assert lp.finish() == 0, lp.log()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_commands_zero_and_disarm_then_exits_0(tmp_path, mcu, sig):
+    frames = make_frames(tmp_path / "f", "L" * 20)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path)
+    lp = LoopProc(cfg)                                            # no max ticks: runs until signalled
+    try:
+        lp.wait_for("ARMING -> FOLLOWING")
+        i = lp.wait_for("status: state=FOLLOWING")
+        assert "mcu=ARMED" in lp.lines[i] and "out=0/0" not in lp.lines[i], lp.log()
+        lp.proc.send_signal(sig)
+        assert lp.finish(30) == 0, lp.log()
+    finally:
+        lp.kill()
+    assert "signal: zero speed and DISARM sent" in lp.log()
+    tel = read_mcu(mcu.link_path)
+    assert tel.state == P.STATE_DISARMED
+    assert (tel.out_a, tel.out_b) == (0, 0)
+    assert tel.faults == 0
+
+
+class FakeMcu:
+    """A pty peer that answers HELLO_REQUEST with a HELLO of another protocol version and sends
+    telemetry; it records every message type it receives."""
+
+    def __init__(self, link_path: str, version: int) -> None:
+        self.master, slave = os.openpty()
+        self.slave_name = os.ttyname(slave)
+        os.close(slave)
+        os.symlink(self.slave_name, link_path)
+        self.version = version
+        self.received: list[int] = []
+        self.stop = False
+        self.seq = 0
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _frame(self, msg_type: int, payload: bytes) -> bytes:
+        self.seq += 1
+        return P.frame_bytes(msg_type, self.seq, payload)
+
+    def _run(self) -> None:
+        import select
+        dec = P.Decoder()
+        hello = struct.pack("<BBBBIBB", self.version, 9, 9, 9, 0xDEADBEEF, 0, 0)
+        telem = bytes(44)                                         # DISARMED, no faults
+        next_tel = 0.0
+        while not self.stop:
+            r, _, _ = select.select([self.master], [], [], 0.02)
+            if r:
+                try:
+                    data = os.read(self.master, 4096)
+                except OSError:
+                    data = b""
+                for fr in dec.feed(data):
+                    self.received.append(fr.type)
+                    if fr.type == P.HELLO_REQUEST:
+                        os.write(self.master, self._frame(P.HELLO, hello))
+            if time.monotonic() >= next_tel:
+                next_tel = time.monotonic() + 0.02
+                try:
+                    os.write(self.master, self._frame(P.TELEMETRY, telem))
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self.stop = True
+        self.t.join(2)
+        os.close(self.master)
+
+
+def test_protocol_version_mismatch_refuses_to_arm(tmp_path):
+    frames = make_frames(tmp_path / "f", "L" * 10)
+    link_path = str(tmp_path / "fake_uart")
+    fake = FakeMcu(link_path, version=P.PROTOCOL_VERSION + 1)
+    try:
+        cfg = write_config(tmp_path / "c.toml", frames, link_path)
+        lp = LoopProc(cfg, "--max-ticks", "250")
+        assert lp.finish() == 0, lp.log()
+    finally:
+        fake.close()
+    msg = "the MCU speaks protocol version %d, this program speaks %d" % (P.PROTOCOL_VERSION + 1,
+                                                                           P.PROTOCOL_VERSION)
+    assert msg in lp.log()
+    assert "BOOT -> FAULT (fault): protocol version" in lp.log()
+    assert P.HELLO_REQUEST in fake.received
+    assert P.ARM not in fake.received and P.PARAM_SET not in fake.received
+    assert "READY" not in " ".join(lp.transitions())
+
+
+def _one_line_failure(tmp_path, cfg: Path, rc: int) -> str:
+    r = subprocess.run([sys.executable, "-m", "firmware", "--config", str(cfg), "--max-ticks", "5"],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == rc, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    return lines[0]
+
+
+def test_missing_camera_device_is_named(tmp_path, mcu):
+    cfg = write_config(tmp_path / "c.toml", "", mcu.link_path,
+                       camera={"backend": "v4l2", "device": "/dev/video97"})
+    line = _one_line_failure(tmp_path, cfg, 1)
+    assert "camera v4l2 /dev/video97: no such device" in line
+
+
+def test_missing_replay_folder_is_named(tmp_path, mcu):
+    cfg = write_config(tmp_path / "c.toml", tmp_path / "nothing", mcu.link_path)
+    line = _one_line_failure(tmp_path, cfg, 1)
+    assert str(tmp_path / "nothing") in line and "no such file or directory" in line
+
+
+def test_missing_serial_port_is_named(tmp_path):
+    frames = make_frames(tmp_path / "f", "L")
+    cfg = write_config(tmp_path / "c.toml", frames, "/dev/ttyNOPE7")
+    line = _one_line_failure(tmp_path, cfg, 1)
+    assert "/dev/ttyNOPE7" in line
+
+
+def test_bad_config_value_is_named(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[loop]\nrate_hz = -5.0\n")
+    line = _one_line_failure(tmp_path, cfg, 2)
+    assert "[loop] rate_hz" in line and str(cfg) in line
+
+
+def test_unknown_controller_is_named(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[loop]\ncontroller = "nope"\n')
+    line = _one_line_failure(tmp_path, cfg, 2)
+    assert "[loop] controller" in line and "'nope'" in line
