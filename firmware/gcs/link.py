@@ -9,6 +9,7 @@ radio. docs/gcs.md documents every number.
 from __future__ import annotations
 
 import logging
+import math
 import select
 import threading
 import time
@@ -50,7 +51,7 @@ class GcsLink:
         self.params = ParamStore(cfg, self.g.param_file or overlay)
         self.sysid, self.compid = self.g.system_id, self.g.component_id
         self.counters: dict[str, int] = dict.fromkeys((
-            "rx_messages", "rx_bad_data", "rx_truncated", "unsigned_refused", "badsig_refused",
+            "rx_bytes", "rx_datagrams", "rx_messages", "rx_bad_data", "rx_truncated", "unsigned_refused", "badsig_refused",
             "replay_refused", "commands", "commands_denied", "manual_inputs", "manual_timeouts",
             "params_set", "params_refused", "gcs_failsafes", "internal_errors"), 0)
         self._conn: Any = None
@@ -143,10 +144,7 @@ class GcsLink:
                 self._receive(wait)
                 self._housekeeping(time.monotonic_ns())
             except Exception:   # a bug or a vehicle-side error: counted and logged, the link lives on
-                self.counters["internal_errors"] += 1
-                if self._bad_logged < 5:
-                    self._bad_logged += 1
-                    log.exception("gcs link: error in the link thread (counted)")
+                self._internal_error()
                 time.sleep(POLL_S)
 
     # ---- input -----------------------------------------------------------------------------------
@@ -169,6 +167,8 @@ class GcsLink:
                     return
                 except OSError:       # ICMP port unreachable from a vanished client, etc.
                     return
+                self.counters["rx_datagrams"] += 1
+                self.counters["rx_bytes"] += len(data)
                 msgs = self._parse(data, datagram=True)
                 if msgs and conn.udp_server:
                     # only a peer that sent a valid (and, with a key, signed) frame gets telemetry
@@ -179,6 +179,7 @@ class GcsLink:
         else:
             data = conn.recv(4096)
             if data:
+                self.counters["rx_bytes"] += len(data)
                 for m in self._parse(data if isinstance(data, (bytes, bytearray)) else data.encode(),
                                      datagram=False):
                     self._dispatch(m)
@@ -219,7 +220,16 @@ class GcsLink:
         self.counters["rx_messages"] += 1
         handler = self._handlers.get(m.get_type())
         if handler is not None:
-            handler(m)
+            try:
+                handler(m)
+            except Exception:   # one bad message must not cost the others in the datagram
+                self._internal_error()
+
+    def _internal_error(self) -> None:
+        self.counters["internal_errors"] += 1
+        if self._bad_logged < 5:
+            self._bad_logged += 1
+            log.exception("gcs link: error in the link thread (counted)")
 
     def _for_us(self, system: int, component: int | None = None) -> bool:
         return system in (0, self.sysid) and (component is None or component in (0, self.compid))
@@ -246,7 +256,7 @@ class GcsLink:
     def _on_set_mode(self, m: Any) -> None:
         # the legacy SET_MODE message: ArduPilot answers it with a COMMAND_ACK for command 11
         if self._for_us(m.target_system):
-            result, why = self._set_mode(int(m.custom_mode))
+            result, why = self._set_mode(m.custom_mode)
             self._ack(m, mav.MAVLINK_MSG_ID_SET_MODE, result, why, "mode change")
 
     def _command(self, m: Any, cmd: int, p: tuple[float, ...]) -> None:
@@ -265,9 +275,9 @@ class GcsLink:
             result = mav.MAV_RESULT_ACCEPTED if ok else mav.MAV_RESULT_DENIED
         elif cmd == mav.MAV_CMD_DO_SET_MODE:
             what = "mode change"
-            result, why = self._set_mode(int(p[1]))
+            result, why = self._set_mode(_whole(p[1]))
         elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
-                cmd == mav.MAV_CMD_REQUEST_MESSAGE and int(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
+                cmd == mav.MAV_CMD_REQUEST_MESSAGE and _whole(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
             what = "request"
             self._send_autopilot_version()
             result = mav.MAV_RESULT_ACCEPTED
@@ -275,8 +285,8 @@ class GcsLink:
             what, result = "command", mav.MAV_RESULT_UNSUPPORTED
         self._ack(m, cmd, result, why, what)
 
-    def _set_mode(self, number: int) -> tuple[int, str]:
-        name = P.MODE_NAMES.get(number)
+    def _set_mode(self, number: int | None) -> tuple[int, str]:
+        name = P.MODE_NAMES.get(number) if number is not None else None
         if name is None:
             return mav.MAV_RESULT_DENIED, f"unknown mode {number} (HOLD 4, FOLLOW_LINE 10, MANUAL 0)"
         ok, why = self.port.request_mode(name)
@@ -454,6 +464,11 @@ class GcsLink:
 
     def _boot_ms(self, now: int) -> int:
         return ((now - self._t0) // 1_000_000) & 0xFFFFFFFF
+
+
+def _whole(x: float) -> int | None:
+    """A float command parameter as an integer, or None for NaN, infinities and fractions."""
+    return int(x) if math.isfinite(x) and x == int(x) else None
 
 
 def _pid(raw: Any) -> str:
