@@ -39,12 +39,13 @@ def _sync_window(opts: Options, interactive: bool) -> float:
     return 30.0 if opts.enter == "manual" and not interactive else 5.0
 
 
-def _connect(opts: Options, port: Port, session: Session, progress: Progress, chip: Chip) -> None:
+def _connect(opts: Options, port: Port, session: Session, progress: Progress, chip: Chip,
+             rmap: entry.ResetMap) -> None:
     """Enter the bootloader, learn its commands, and check it is the chip we expect."""
     interactive = sys.stdin.isatty() and sys.stdout.isatty()
     window = _sync_window(opts, interactive)
     if opts.enter == "dtr-rts":
-        how = entry.enter_dtr_rts(port, session, entry.parse_reset_map(opts.reset_map), window)
+        how = entry.enter_dtr_rts(port, session, rmap, window)
     elif opts.enter == "manual":
         how = entry.enter_manual(port, session, window, interactive)
     else:
@@ -129,6 +130,7 @@ def _read_back(opts: Options, session: Session, progress: Progress, chip: Chip) 
 
 
 def run(opts: Options, progress: Progress, chip: Chip = STM32F405) -> int:
+    rmap = entry.parse_reset_map(opts.reset_map)  # a bad --reset-map is reported before anything
     plan = None
     if opts.read_back is None:
         if not opts.firmware:
@@ -145,7 +147,7 @@ def run(opts: Options, progress: Progress, chip: Chip = STM32F405) -> int:
     port = Port(opts.port, opts.baud, opts.parity)
     session = Session(port)
     with port:
-        _connect(opts, port, session, progress, chip)
+        _connect(opts, port, session, progress, chip, rmap)
         if plan is None:
             _read_back(opts, session, progress, chip)
             return 0
@@ -161,5 +163,5 @@ def run(opts: Options, progress: Progress, chip: Chip = STM32F405) -> int:
             session.go(plan.go)
             progress.info("go: started the application at 0x%08X" % plan.go)
         elif opts.enter == "dtr-rts":
-            entry.leave_dtr_rts(port, entry.parse_reset_map(opts.reset_map))
+            entry.leave_dtr_rts(port, rmap)
     return 0

@@ -1,0 +1,115 @@
+"""Bootloader entry (reset wiring, manual) and progress output."""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import pytest
+
+from tests.hil_sim.boot_harness import BootSim, run_flash
+from tools.stm32boot.entry import ResetMap, parse_reset_map, reset_sequence, run_lines
+from tools.stm32boot.errors import UsageError
+from tools.stm32boot.port import Port
+from tools.stm32boot.progress import Progress
+
+
+class LineRecorder(Port):
+    """A Port whose modem-line writes are recorded instead of sent (a pty has no modem lines)."""
+
+    def __init__(self) -> None:
+        super().__init__("recorder", 115200, "even")
+        self.calls: list[tuple[bool | None, bool | None]] = []
+
+    def set_lines(self, rts: bool | None = None, dtr: bool | None = None) -> None:
+        self.calls.append((rts, dtr))
+
+
+def test_default_wiring_is_rts_boot0_dtr_nrst_active_low() -> None:
+    rmap = parse_reset_map(None)
+    assert rmap == ResetMap("rts", False, "dtr", False)
+    # BOOT0 high = RTS pin high = RTS released; NRST low (reset) = DTR pin low = DTR asserted.
+    assert rmap.lines(boot0_high=True, in_reset=True) == {"rts": False, "dtr": True}
+    assert rmap.lines(boot0_high=True, in_reset=False) == {"rts": False, "dtr": False}
+    assert rmap.lines(boot0_high=False, in_reset=False) == {"rts": True, "dtr": False}
+
+
+@pytest.mark.parametrize("spec, expected", [
+    ("swap", ResetMap("dtr", False, "rts", False)),
+    ("invert-boot0", ResetMap("rts", True, "dtr", False)),
+    ("swap,invert-nrst", ResetMap("dtr", False, "rts", True)),
+    ("boot0=!dtr,nrst=rts", ResetMap("dtr", True, "rts", False)),
+])
+def test_reset_map_specs(spec: str, expected: ResetMap) -> None:
+    assert parse_reset_map(spec) == expected
+
+
+@pytest.mark.parametrize("spec", ["boot0=rts,nrst=rts", "bogus", "nrst=!cts"])
+def test_reset_map_errors(spec: str) -> None:
+    with pytest.raises(UsageError, match="--reset-map"):
+        parse_reset_map(spec)
+
+
+def test_reset_sequence_holds_boot0_high_through_reset() -> None:
+    port, waits = LineRecorder(), []
+    rmap = parse_reset_map("swap,invert-boot0")  # BOOT0 <- !DTR, NRST <- RTS
+    run_lines(port, rmap, reset_sequence(rmap), sleep=waits.append)
+    # step 1: in reset (RTS asserted -> NRST low), BOOT0 high (inverted DTR: asserted)
+    # step 2: reset released, BOOT0 still high
+    assert port.calls == [(True, True), (False, True)]
+    assert waits and all(w > 0 for w in waits)
+
+
+def test_manual_entry_without_a_terminal(tmp_path: Path) -> None:
+    fw = tmp_path / "fw.bin"
+    fw.write_bytes(bytes(range(256)) * 4)
+    with BootSim(tmp_path) as sim:
+        result = run_flash("--port", str(sim.link), "--parity", "none", "--enter", "manual",
+                           "--verify", str(fw))
+        flash = sim.stop()
+    assert result.returncode == 0, result.stderr
+    assert "hold BOOT0 high and press RESET" in result.stdout
+    assert flash[:1024] == fw.read_bytes()
+
+
+def test_quiet_prints_nothing(tmp_path: Path) -> None:
+    fw = tmp_path / "fw.bin"
+    fw.write_bytes(b"\x01" * 512)
+    with BootSim(tmp_path) as sim:
+        result = run_flash("--port", str(sim.link), "--parity", "none", "--quiet", "--verify", str(fw))
+        sim.stop()
+    assert result.returncode == 0 and result.stdout == "" and result.stderr == ""
+
+
+class FakeTty(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_bar_and_lines() -> None:
+    out = FakeTty()
+    bar = Progress("auto", out)
+    assert bar.mode == "bar"
+    bar.start("write", 4096)
+    bar.update(1024)
+    bar._draw()
+    bar.update(4096)
+    bar.finish()
+    text = out.getvalue()
+    assert "\rwrite" in text and " 25%" in text and "100%" in text and "KiB/s" in text
+    assert "4.0/4.0 KiB" in text and text.endswith("\n")
+
+    plain = io.StringIO()
+    lines = Progress("auto", plain)
+    assert lines.mode == "lines"
+    lines.start("verify", 2048)
+    lines.update(2048)
+    lines.finish()
+    assert plain.getvalue().startswith("verify: 2048 bytes in ") and "\r" not in plain.getvalue()
+
+    quiet = io.StringIO()
+    q = Progress("quiet", quiet)
+    q.start("write", 10)
+    q.update(10)
+    q.finish()
+    q.info("hello")
+    assert quiet.getvalue() == ""
