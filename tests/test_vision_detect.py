@@ -8,7 +8,7 @@ import pytest
 
 from firmware.config import load_config, replace
 from firmware.vision import Detection, LineDetector
-from tests.synth_frames import floor_to_pixel, line_frame, pixel_to_floor_y, rect, speck
+from tests.synth_frames import FLOOR, floor_to_pixel, line_frame, pixel_to_floor_y, rect, speck
 
 TRUTH_TOL_PX = 2.0    # detected centroid vs the drawn line's pixel centroid
 AGREE_TOL_PX = 2.0    # fast vs paper centroid (the bound)
@@ -88,6 +88,18 @@ def test_dim_line_near_the_threshold_biases_paper_not_fast() -> None:
     fast_err = math.hypot(fast.cx - scene.cx, fast.cy - scene.cy)
     assert fast_err <= 0.5 and paper_err > 1.0 and p[1] > scene.cy
     assert math.hypot(fast.cx - p[0], fast.cy - p[1]) <= 2.5
+
+
+@pytest.mark.parametrize("mode", ["paper", "fast"])
+def test_holes_in_the_tape_count_as_line(mode: str) -> None:
+    # Worn patches inside the tape: the paper's external contour encloses them, so its centroid is
+    # that of the whole tape; fast mode fills the holes to match (unfilled, it would be ~9 px low).
+    scene = line_frame(line_width=60, distractors=[rect((312, 90), (24, 70), FLOOR),
+                                                   rect((325, 200), (20, 50), FLOOR)])
+    det = _detect(mode, scene.frame)
+    assert det.found
+    assert math.hypot(det.cx - scene.cx, det.cy - scene.cy) <= TRUTH_TOL_PX
+    assert det.area_px == pytest.approx(scene.area, rel=0.05)
 
 
 def test_no_line_is_not_found_in_both_modes() -> None:

@@ -8,8 +8,9 @@ What it does differently, and why (figures in docs/vision.md):
 - HSV conversion and `inRange` on the sampled image, into preallocated buffers. The paper's
   Gaussian blur only smooths the mask's edge; it is skipped.
 - Connected components with stats (8-connected, like the contour follower): the largest component
-  is the paper's largest external contour (without holes), chosen the same way.
-- The centroid and the band centroids come from two small matrix products over the chosen
+  is the paper's largest external contour. Its holes are filled (a flood from outside, in its
+  bounding box), because the paper's contour moments count them as line.
+- The centroid and the band centroids come from two small matrix products over the filled
   component's mask, using each sample's true full-frame position.
 Every output array is preallocated and written via `dst=`/`out=`. The only per-call objects are the
 component stats table OpenCV returns (a row per blob) and Python floats.
@@ -26,6 +27,7 @@ from firmware.vision.roi import band_of_rows
 
 _AREA = cv2.CC_STAT_AREA
 _CCL = getattr(cv2, "CCL_BBDT", cv2.CCL_DEFAULT)   # the block-based labeller measured fastest here
+_FLOOD_OUTSIDE = 4 | cv2.FLOODFILL_MASK_ONLY | (1 << 8)   # 4-connected, mark the mask with 1
 
 
 class FastPipeline:
@@ -58,6 +60,9 @@ class FastPipeline:
         self._labels_other = np.empty((sh, sw), np.int32)
         self._sel = np.empty((sh, sw), np.uint8)
         self._sel32 = np.empty((sh, sw), np.float32)
+        self._pad = np.zeros((sh + 2, sw + 2), np.uint8)      # the chosen blob, with a zero ring
+        self._pad_inner = self._pad[1:-1, 1:-1]
+        self._flood = np.zeros((sh + 4, sw + 4), np.uint8)    # floodFill's mask: 2 larger
         # Per row r, sel @ [s*i + x, 1, i % s] = (Σ column part of x, count, Σ y phase); the row's
         # own parts (x phase, s*r + y) are then added times the count.
         self._xo = np.ascontiguousarray(np.stack([s * col + x, np.ones(sw), py], axis=1)
@@ -108,29 +113,44 @@ class FastPipeline:
             n, _, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
                 self._mask, 8, cv2.CV_32S, _CCL, labels)
         k = 1 + int(stats[1:, _AREA].argmax()) if n > 1 else 0
-        area = float(stats[k, _AREA]) * self._cell_area if k else 0.0
+        if k:
+            self._fill_holes(self._mask if n == 2 else labels, k, stats[k])
+            total = self._sums(bands)
+            area = float(total[1]) / 255.0 * self._cell_area
         if not k or area < self._min_area:
             res.clear()
             if bands is not None:
                 bands.fill(np.nan)
             return 0
-        total = self._sums(self._mask if n == 2 else labels, k, bands)
         res.found = True
         res.cx = float(total[0] / total[1])
         res.cy = float(total[2] / total[1])
         res.area_px = area
         return k
 
-    def _sums(self, labels: np.ndarray, k: int, bands: np.ndarray | None) -> np.ndarray:
-        """(Σx, count, Σy) over component k's samples in full-frame pixels; fills band centroids.
+    def _fill_holes(self, labels: np.ndarray, k: int, box: np.ndarray) -> None:
+        """Component k with its holes filled into `_sel` (255): the region inside its outer border.
 
-        `labels` may be the mask itself when component k is its only one (saves the compare).
+        The paper takes the moments of the external contour, so holes (worn tape, glare) count as
+        line. Everything in k's bounding box that a 4-connected flood from outside cannot reach is
+        inside k's outer border (8-connected foreground, 4-connected background, as the contour
+        follower sees it). `labels` may be the mask itself when k is its only component.
         """
+        bx, by, bw, bh = int(box[0]), int(box[1]), int(box[2]), int(box[3])
         if labels.dtype == np.uint8:
-            np.copyto(self._sel32, labels)
+            np.copyto(self._pad_inner, labels)
         else:
-            cv2.compare(labels, k, cv2.CMP_EQ, dst=self._sel)
-            np.copyto(self._sel32, self._sel)        # 0/255: the scale cancels in every ratio
+            cv2.compare(labels, k, cv2.CMP_EQ, dst=self._pad_inner)
+        window = self._pad[by:by + bh + 2, bx:bx + bw + 2]   # the box and a 1-sample ring
+        flood = self._flood[0:bh + 4, 0:bw + 4]
+        flood.fill(0)
+        cv2.floodFill(window, flood, (0, 0), 0, 0, 0, _FLOOD_OUTSIDE)
+        self._sel.fill(0)
+        cv2.compare(flood[2:-2, 2:-2], 0, cv2.CMP_EQ, dst=self._sel[by:by + bh, bx:bx + bw])
+
+    def _sums(self, bands: np.ndarray | None) -> np.ndarray:
+        """(Σx, 255·count, Σy) over the samples in `_sel`, full-frame pixels; fills band centroids."""
+        np.copyto(self._sel32, self._sel)            # 0/255: the scale cancels in every ratio
         tmp = self._tmp
         # np.dot with out= is the allocation-free product here (np.matmul and where= are not).
         np.dot(self._sel32, self._xo, out=self._rows)
@@ -154,7 +174,7 @@ class FastPipeline:
         """The tracked blob's outline in full-frame pixels, at the sampling grid (allocates)."""
         if not self._label:
             return []
-        cv2.compare(self._labels, self._label, cv2.CMP_EQ, dst=self._sel)
+        cv2.compare(self._labels, self._label, cv2.CMP_EQ, dst=self._sel)   # _sel may hold another profile
         contours, _ = cv2.findContours(self._sel, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         s = self._step
         origin = np.array([self._roi[0] + s // 2, self._roi[1] + s // 2], np.int32)
