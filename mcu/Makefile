@@ -36,7 +36,7 @@ tools: $(B)/tools/frametool $(B)/tools/frametool-asan
 fuzz: $(B)/fuzz/fuzz_frames
 
 HOST_CFLAGS := $(WARN) -D_GNU_SOURCE -DBUILD_ID=0x$(HOST_ID)u
-ASAN_FLAGS  := -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined -fno-sanitize-recover=all
+ASAN_FLAGS  := -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined,float-cast-overflow -fno-sanitize-recover=all
 
 $(B)/host/motor_ctrl: $(HOST_SRC) $(HDRS) Makefile
 	@mkdir -p $(@D)
@@ -64,7 +64,7 @@ $(B)/tools/frametool-asan: tests/frametool.c protocol.c protocol.h Makefile
 
 $(B)/fuzz/fuzz_frames: fuzz/fuzz_frames.c $(CORE) board/testlib.c $(HDRS) Makefile
 	@mkdir -p $(@D)
-	$(CLANG) $(WARN) -Wno-missing-prototypes -O1 -g -fsanitize=fuzzer,address,undefined \
+	$(CLANG) $(WARN) -Wno-missing-prototypes -O1 -g -fsanitize=fuzzer,address,undefined,float-cast-overflow \
 	    -fno-sanitize-recover=all -o $@ fuzz/fuzz_frames.c $(CORE) board/testlib.c -lm
 
 # ---- STM32F405 -------------------------------------------------------------------------------
