@@ -257,3 +257,21 @@ def test_bad_command_line_is_refused():
     proc = subprocess.run([str(build("host")), "--uart", "tcp:0", "--plant", "none", "--clock", "lockstep"],
                           capture_output=True, text=True, timeout=10)
     assert proc.returncode == 2 and "lockstep" in proc.stderr
+
+
+def test_lockstep_waits_for_announced_link_bytes(tmp_path):
+    """A STEP announcing link_rx_total bytes is not run until they arrived (here: written late)."""
+    import threading
+
+    with HostMcu(tmp_path, clock="lockstep") as mcu:
+        link = Link(mcu.link_path)
+        mcu.step(1000, 0, 0)
+        arm = P.frame_bytes(P.ARM, 1)
+        late = threading.Timer(0.3, lambda: (link.ser.write(arm), link.ser.flush()))
+        late.start()
+        t0 = time.monotonic()
+        out = mcu.step(2000, 0, 0, link_rx_total=len(arm))
+        late.join()
+        assert time.monotonic() - t0 >= 0.25          # it blocked for the bytes ...
+        assert out.state == P.STATE_ARMED and out.time_us == 2000   # ... and handled them at t = 2 ms
+        link.close()
