@@ -1,0 +1,210 @@
+"""Camera renderer: the 640x480 view of the course from a vehicle pose, through `firmware.camera_model`.
+
+The floor (texture, lighting gradient, shadows, tape wear) is baked once into a 1 cm world texture
+and warped per frame with the camera's floor homography. The tape and the distractors are drawn
+per frame straight into image space: the tape's edges, sampled every 5 mm along the centreline,
+are projected through the same homography and filled as polygons (a homography maps lines to
+lines, so the tape's edges are exact at any distance, with no texture resolution limit).
+Then sensor exposure and noise. All frame buffers are preallocated.
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from firmware.camera_model import PIXEL_CENTRE, CameraModel
+from firmware.config import CameraConfig
+from tests.hil_sim.course import TAPE_BGR, Course
+
+FLOOR_PX_M = 0.01           # world texture resolution for the floor (its pattern is smooth at this scale)
+CHUNK_PTS = 40              # centreline samples per culling chunk (0.2 m)
+MIN_DEPTH_M = 0.03          # tape closer than this to the lens plane is not drawn (it is out of view anyway)
+SHADE_ONE = 128.0           # texture channel value meaning "x1.0" (pattern and wear)
+LIGHT_ONE = 100.0           # light channel value meaning "x1.0" (room for up to x2.55)
+WALL_BGR = (90.0, 90.0, 90.0)
+# OpenCV puts pixel (i, j)'s centre at (i, j); the camera model at (i + 0.5, j + 0.5).
+_OPENCV_FROM_MODEL = np.array([[1.0, 0.0, -PIXEL_CENTRE], [0.0, 1.0, -PIXEL_CENTRE], [0.0, 0.0, 1.0]])
+
+
+class Renderer:
+    """Renders frames of one course for one camera; `render()` returns its own preallocated buffer."""
+
+    def __init__(self, course: Course, cam: CameraConfig, noise_sigma: float = 2.5, seed: int | None = None):
+        self.course = course
+        self.model = CameraModel(cam)
+        self.w, self.h = cam.width, cam.height
+        self.noise_sigma = noise_sigma
+        self.rng = np.random.default_rng(course.seed if seed is None else seed)
+        self._bake_floor()
+        self._prepare_tape()
+        h, w = self.h, self.w
+        self.tex_view = np.zeros((h, w, 3), np.uint8)
+        self.mask = np.zeros((h, w), np.uint8)
+        self.dmask = {c: np.zeros((h, w), np.uint8) for c in self.distractor_colors}
+        self.f_shade = np.zeros((h, w), np.float32)
+        self.f_light = np.zeros((h, w), np.float32)
+        self.f_m = np.zeros((h, w), np.float32)
+        self.f_img = np.zeros((h, w, 3), np.float32)
+        self.f_tmp = np.zeros((h, w, 3), np.float32)
+        self.frame = np.zeros((h, w, 3), np.uint8)
+        self.noise_bank = (self.rng.standard_normal((h + 97, w, 3)) * noise_sigma).astype(np.float32)
+        self.floor_bgr = np.array(course.floor_bgr, np.float32)
+        self.line_bgr = np.array(course.line_bgr, np.float32)
+        self.sky_rows = int(min(h, max(0, math.ceil(self.model.horizon_v + 1.0))))
+
+    # ---- one-time preparation ------------------------------------------------------------------
+
+    def _bake_floor(self) -> None:
+        c = self.course
+        x0, y0, x1, y1 = c.bounds(margin_m=2.0)
+        px = FLOOR_PX_M
+        cols, rows = int(math.ceil((x1 - x0) / px)) + 1, int(math.ceil((y1 - y0) / px)) + 1
+        self.tex_origin = (x0, y1)
+        rng = np.random.default_rng(c.seed + 1)
+        xs = x0 + np.arange(cols, dtype=np.float32) * px
+        ys = y1 - np.arange(rows, dtype=np.float32) * px
+        if c.floor_texture == "plain":
+            pattern = np.zeros((rows, cols), np.float32)
+        elif c.floor_texture == "noise":
+            pattern = rng.standard_normal((rows, cols)).astype(np.float32)
+            sigma = max(0.5, c.texture_scale_m / px / 3.0)
+            pattern = cv2.GaussianBlur(pattern, (0, 0), sigma)
+            pattern /= max(1e-6, float(pattern.std()))
+            pattern += 0.4 * rng.standard_normal((rows, cols)).astype(np.float32)
+        elif c.floor_texture == "tiles":
+            gx = np.abs(((xs / c.texture_scale_m) + 0.5) % 1.0 - 0.5) * c.texture_scale_m < 0.004
+            gy = np.abs(((ys / c.texture_scale_m) + 0.5) % 1.0 - 0.5) * c.texture_scale_m < 0.004
+            pattern = -3.0 * (gx[None, :] | gy[:, None]).astype(np.float32)
+            pattern += 0.3 * rng.standard_normal((rows, cols)).astype(np.float32)
+        else:  # wood: stripes along x with grain noise
+            stripe = np.sin(ys * (2 * math.pi / c.texture_scale_m))[:, None].astype(np.float32)
+            pattern = np.repeat(stripe, cols, axis=1) + 0.5 * cv2.GaussianBlur(
+                rng.standard_normal((rows, cols)).astype(np.float32), (0, 0), 1.5)
+        shade = np.clip(SHADE_ONE * (1.0 + c.texture_contrast * pattern), 0, 255)
+        light = np.full((rows, cols), c.brightness, np.float32)
+        light += (xs - x0)[None, :] * c.gradient_per_m[0] + (ys - y0)[:, None] * c.gradient_per_m[1]
+        for sh in c.shadows:
+            d2 = (xs[None, :] - sh.x) ** 2 + (ys[:, None] - sh.y) ** 2
+            light *= 1.0 - sh.depth * np.exp(-d2 / (2 * (sh.radius_m / 2.0) ** 2))
+        light = np.clip(light * LIGHT_ONE, 1, 255)
+        wear = np.full((rows, cols), 255, np.float32)
+        if c.wear > 0:
+            worn = cv2.GaussianBlur(rng.standard_normal((rows, cols)).astype(np.float32), (0, 0), 0.8)
+            cut = np.quantile(worn, 1.0 - c.wear)
+            wear[worn > cut] = 40.0
+        self.floor_tex = np.dstack([shade, light, wear]).astype(np.uint8)
+        self.T_world_from_tex = np.array([[px, 0.0, x0], [0.0, -px, y1], [0.0, 0.0, 1.0]])
+
+    def _prepare_tape(self) -> None:
+        c = self.course
+        n = np.column_stack([-np.sin(c.heading), np.cos(c.heading)]) * (c.line_width_m / 2.0)
+        self.left = c.xy + n
+        self.right = c.xy - n
+        self.tape_on = c.tape_mask()
+        starts = np.arange(0, len(c.s), CHUNK_PTS)
+        self.chunk_start = starts
+        centres = np.array([c.xy[i:i + CHUNK_PTS + 1].mean(axis=0) for i in starts])
+        self.chunk_centre = centres
+        self.distractor_colors = sorted({d.color for d in c.distractors})
+        self.distractor_polys = []
+        for d in c.distractors:
+            a = math.radians(d.angle_deg)
+            ux, uy = math.cos(a) * d.length_m / 2, math.sin(a) * d.length_m / 2
+            vx, vy = -math.sin(a) * d.width_m / 2, math.cos(a) * d.width_m / 2
+            corners = np.array([[d.x + ux + vx, d.y + uy + vy], [d.x - ux + vx, d.y - uy + vy],
+                                [d.x - ux - vx, d.y - uy - vy], [d.x + ux - vx, d.y + uy - vy]])
+            # Subdivide the edges so the depth clip below keeps a partly visible patch.
+            dense = np.vstack([np.linspace(corners[k], corners[(k + 1) % 4], 20, endpoint=False) for k in range(4)])
+            self.distractor_polys.append((d.color, dense))
+
+    # ---- per frame -----------------------------------------------------------------------------
+
+    def img_from_world(self, x: float, y: float, heading: float) -> np.ndarray:
+        """Homography: world floor point -> image pixel, for the vehicle at pose (x, y, heading)."""
+        c, s = math.cos(heading), math.sin(heading)
+        veh_from_world = np.array([[c, s, -(c * x + s * y)], [-s, c, s * x - c * y], [0.0, 0.0, 1.0]])
+        return _OPENCV_FROM_MODEL @ self.model.H_img_from_ground @ veh_from_world
+
+    def _project(self, H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        p = pts @ H[:, :2].T + H[:, 2]
+        return p[:, :2] / p[:, 2:3]
+
+    def _fill_runs(self, mask: np.ndarray, H: np.ndarray, left: np.ndarray, right: np.ndarray,
+                   ok: np.ndarray) -> None:
+        """Fill the tape strip between the edge polylines wherever `ok` holds (runs of samples)."""
+        if ok.sum() < 2:
+            return
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if b - a < 2:
+                continue
+            pl, pr = self._project(H, left[a:b]), self._project(H, right[a:b])
+            poly = np.vstack([pl, pr[::-1]])
+            poly = np.clip(poly, -1e5, 1e5)
+            cv2.fillPoly(mask, [np.round(poly * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
+
+    def render(self, x: float, y: float, heading: float, exposure: float = 1.0,
+               black: bool = False) -> np.ndarray:
+        """The camera frame (BGR uint8) for the vehicle reference point at (x, y) facing `heading`."""
+        if black:
+            self.frame[:] = 0
+            return self.frame
+        H = self.img_from_world(x, y, heading)
+        cv2.warpPerspective(self.floor_tex, H @ self.T_world_from_tex, (self.w, self.h), dst=self.tex_view,
+                            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # Cull: only chunks near the camera's field of view can appear.
+        m = self.model
+        ch, sh = math.cos(heading), math.sin(heading)
+        vx, vy = x + ch * (m.forward_m + 0.6), y + sh * (m.forward_m + 0.6)
+        d2 = (self.chunk_centre[:, 0] - vx) ** 2 + (self.chunk_centre[:, 1] - vy) ** 2
+        self.mask[:] = 0
+        c = self.course
+        for k in np.flatnonzero(d2 < 1.5 ** 2):
+            a = self.chunk_start[k]
+            b = min(len(c.s), a + CHUNK_PTS + 1)
+            L, R = self.left[a:b], self.right[a:b]
+            depth_l = m.depth(ch * (L[:, 0] - x) + sh * (L[:, 1] - y), 0.0)
+            depth_r = m.depth(ch * (R[:, 0] - x) + sh * (R[:, 1] - y), 0.0)
+            ok = self.tape_on[a:b] & (depth_l > MIN_DEPTH_M) & (depth_r > MIN_DEPTH_M)
+            self._fill_runs(self.mask, H, L, R, ok)
+        tv = self.tex_view
+        np.multiply(tv[:, :, 0], 1.0 / SHADE_ONE, out=self.f_shade, casting="unsafe")
+        np.multiply(tv[:, :, 1], exposure / LIGHT_ONE, out=self.f_light, casting="unsafe")
+        # Tape coverage x wear (worn spots show the floor through the tape).
+        np.multiply(self.mask, 1.0 / 255.0, out=self.f_m, casting="unsafe")
+        self.f_m *= tv[:, :, 2]
+        self.f_m *= 1.0 / 255.0
+        img, tmp = self.f_img, self.f_tmp
+        # floor * shade * (1 - m) + tape * m
+        np.multiply(self.f_shade[:, :, None], self.floor_bgr, out=img)
+        np.subtract(self.line_bgr, img, out=tmp)
+        tmp *= self.f_m[:, :, None]
+        img += tmp
+        for color in self.distractor_colors:
+            dm = self.dmask[color]
+            dm[:] = 0
+            for col, poly in self.distractor_polys:
+                if col != color:
+                    continue
+                dx, dy = poly[:, 0] - x, poly[:, 1] - y
+                if np.hypot(dx, dy).min() > 2.0:
+                    continue
+                if (m.depth(ch * dx + sh * dy, 0.0) <= MIN_DEPTH_M).any():
+                    continue    # partly behind the lens plane: out of view for any usable pitch
+                cv2.fillPoly(dm, [np.round(np.clip(self._project(H, poly), -1e5, 1e5) * 16).astype(np.int32)],
+                             255, cv2.LINE_AA, shift=4)
+            np.multiply(dm, 1.0 / 255.0, out=self.f_m, casting="unsafe")
+            np.subtract(np.array(TAPE_BGR[color], np.float32), img, out=tmp)
+            tmp *= self.f_m[:, :, None]
+            img += tmp
+        img *= self.f_light[:, :, None]
+        if self.noise_sigma > 0:
+            r = int(self.rng.integers(0, self.noise_bank.shape[0] - self.h))
+            img += self.noise_bank[r:r + self.h]
+        if self.sky_rows > 0:
+            img[:self.sky_rows] = WALL_BGR
+        np.clip(img, 0, 255, out=img)
+        self.frame[:] = img     # float -> uint8 cast into the preallocated frame
+        return self.frame
