@@ -250,3 +250,31 @@ def test_fast_centroid_has_no_sampling_phase_bias(x0: float) -> None:
     scene = line_frame(offset=x0 - 300, line_width=40, y_top=101)
     fast = _detect("fast", scene.frame)
     assert abs(fast.cx - scene.cx) <= 0.3 and abs(fast.cy - scene.cy) <= 0.6
+
+
+@pytest.mark.parametrize("mode", ["paper", "fast"])
+def test_odd_sizes_and_random_content_do_not_break_it(mode: str) -> None:
+    rng = np.random.default_rng(7)
+    det = LineDetector(replace(CFG, "vision", min_area_px=20), mode=mode)
+    for h, w in ((16, 16), (47, 33), (481, 643), (480, 640)):
+        for _ in range(3):
+            frame = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+            res = det.detect(frame)
+            if res.found:
+                assert 0 <= res.cx <= w - 1 and 0 <= res.cy <= h - 1 and res.area_px >= 20
+                assert -90 <= res.angle_deg <= 90
+            else:
+                assert math.isnan(res.cx) and np.isnan(res.bands).all()
+
+
+def test_bad_frames_and_options_are_clear_errors() -> None:
+    from firmware.vision import VisionError
+    with pytest.raises(VisionError, match="unknown vision mode"):
+        LineDetector(CFG, mode="quick")
+    with pytest.raises(VisionError, match="no colour profile named 'pink'"):
+        LineDetector(CFG, color="pink")
+    det = LineDetector(CFG)
+    with pytest.raises(VisionError, match="HxWx3 uint8"):
+        det.detect(np.zeros((480, 640), np.uint8))
+    with pytest.raises(VisionError, match="HxWx3 uint8"):
+        det.detect(np.zeros((480, 640, 3), np.float32))
