@@ -5,19 +5,24 @@ Emulated from the unit: an unprivileged user with only the groups it needs, ambi
 capabilities CAP_SYS_NICE + CAP_IPC_LOCK, NoNewPrivileges, MemoryDenyWriteExecute (the kernel's
 PR_SET_MDWE, same refusal of W+X mappings as systemd's seccomp rule), UMask, ProtectSystem=strict
 (every mount read-only but /proc, /sys, /dev), PrivateTmp, InaccessiblePaths=/dev/shm,
-ProtectHome= with BindReadOnlyPaths=, WorkingDirectory, Environment. Not emulated: the system call
-filter, RestrictAddressFamilies, the device ACL and the Protect{Kernel*,Clock,Proc} options (their
-effect is checked by systemd-analyze only). With [realtime] sched_priority and mlockall on, the
+ProtectHome= with BindReadOnlyPaths=, WorkingDirectory, Environment, and SystemCallFilter= +
+SystemCallErrorNumber= + RestrictAddressFamilies= as a seccomp filter built with libseccomp (the
+library systemd uses) from the groups `systemd-analyze syscall-filter` lists. Not emulated: the
+device ACL, RestrictNamespaces=, LockPersonality= and the Protect{Kernel*,Clock,Proc} options
+(checked by systemd-analyze only). With [realtime] sched_priority and mlockall on, the
 test reads back SCHED_FIFO, the locked memory, the uid and the capabilities of the running loop.
 """
 from __future__ import annotations
 
 import ctypes
+import ctypes.util
+import errno
 import grp
 import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -73,15 +78,77 @@ os.execvp(spec["argv"][0], spec["argv"])
 '''
 
 EXEC = r'''
-import ctypes, os, sys
-spec = {"umask": int(sys.argv[1], 8), "workdir": sys.argv[2]}
-os.umask(spec["umask"])
+import ctypes, json, os, sys
+spec = json.load(open(sys.argv[1]))
+os.umask(int(spec["umask"], 8))
+os.chdir(spec["workdir"])
 libc = ctypes.CDLL(None, use_errno=True)
 if libc.prctl(65, 1, 0, 0, 0) != 0:          # PR_SET_MDWE, PR_MDWE_REFUSE_EXEC_GAIN
     sys.exit("exec: PR_SET_MDWE: " + os.strerror(ctypes.get_errno()))
-os.chdir(spec["workdir"])
-os.execv(sys.argv[3], sys.argv[3:])
+# SystemCallFilter= / SystemCallErrorNumber= / RestrictAddressFamilies= (needs no_new_privs: set)
+sc = ctypes.CDLL("libseccomp.so.2")
+sc.seccomp_init.restype = ctypes.c_void_p
+class Cmp(ctypes.Structure):
+    _fields_ = [("arg", ctypes.c_uint), ("op", ctypes.c_int), ("a", ctypes.c_uint64), ("b", ctypes.c_uint64)]
+ALLOW, ERRNO = 0x7FFF0000, 0x00050000
+ctx = ctypes.c_void_p(sc.seccomp_init(ERRNO | spec["errno"]))
+socket_nr = sc.seccomp_syscall_resolve_name(b"socket")
+for name in spec["allow"]:
+    nr = sc.seccomp_syscall_resolve_name(name.encode())
+    if nr < 0 or nr == socket_nr:
+        continue                             # not on this architecture / handled below
+    rc = sc.seccomp_rule_add_array(ctx, ALLOW, nr, 0, None)
+    if rc != 0:
+        sys.exit("exec: seccomp_rule_add %s: %d" % (name, rc))
+if "socket" in spec["allow"]:
+    for fam in spec["families"]:
+        cmp = Cmp(0, 4, fam, 0)              # arg0 == family (SCMP_CMP_EQ)
+        if sc.seccomp_rule_add_array(ctx, ALLOW, socket_nr, 1, ctypes.byref(cmp)) != 0:
+            sys.exit("exec: seccomp socket rule failed")
+if sc.seccomp_load(ctx) != 0:
+    sys.exit("exec: seccomp_load failed")
+import socket
+try:                                         # the filter holds: netlink is not on the list
+    socket.socket(socket.AF_NETLINK, socket.SOCK_RAW)
+    sys.exit("exec: AF_NETLINK socket allowed")
+except PermissionError:
+    print("exec: seccomp filter loaded (%d syscalls)" % len(spec["allow"]), flush=True)
+os.execv(spec["argv"][0], spec["argv"])
 '''
+
+
+def syscall_groups() -> dict[str, list[str]]:
+    """Every `@group` of `systemd-analyze syscall-filter` with its members (syscalls or groups)."""
+    out = subprocess.run(["systemd-analyze", "syscall-filter", "--no-pager"], capture_output=True,
+                         text=True, timeout=30).stdout
+    groups: dict[str, list[str]] = {}
+    current = None
+    for line in out.splitlines():
+        if line.startswith("@"):
+            current = groups.setdefault(line.split()[0], [])
+        elif current is not None and line.strip() and not line.strip().startswith("#"):
+            current.append(line.strip())
+    return groups
+
+
+def expand(names: list[str], groups: dict[str, list[str]]) -> set[str]:
+    out: set[str] = set()
+    for n in names:
+        out |= expand(groups[n], groups) if n.startswith("@") else {n}
+    return out
+
+
+def seccomp_spec(unit: dict[str, list[str]]) -> tuple[list[str], list[int], int]:
+    """The unit's filter as systemd builds it: the allow-list, minus every ~ deny-list after it."""
+    groups = syscall_groups()
+    allow: set[str] = set()
+    for entry in unit["SystemCallFilter"]:
+        if entry.startswith("~"):
+            allow -= expand(entry[1:].split(), groups)
+        else:
+            allow |= expand(entry.split(), groups)
+    families = [getattr(socket, f) for f in unit["RestrictAddressFamilies"][0].split()]
+    return sorted(allow), families, getattr(errno, unit["SystemCallErrorNumber"][0])
 
 
 def _settings(text: str) -> dict[str, list[str]]:
@@ -106,7 +173,8 @@ def _mdwe_supported() -> bool:
 
 
 pytestmark = pytest.mark.skipif(
-    os.geteuid() != 0 or not all(shutil.which(c) for c in ("unshare", "setpriv", "mount"))
+    os.geteuid() != 0 or not all(shutil.which(c) for c in ("unshare", "setpriv", "mount", "systemd-analyze"))
+    or ctypes.util.find_library("seccomp") is None
     or not _can(["unshare", "-m", "--propagation", "private", "true"]) or not _mdwe_supported(),
     reason="needs root, unshare/setpriv/mount, mount namespaces and PR_SET_MDWE (Linux >= 6.3)")
 
@@ -154,7 +222,12 @@ def test_loop_runs_in_the_units_sandbox(tmp_path: Path) -> None:
                    "--bounding-set=-all,+sys_nice,+ipc_lock", "--no-new-privs", "--",
                    "env", "-i", "PATH=/usr/bin:/bin", f"NOTIFY_SOCKET={listener.path}",
                    "WATCHDOG_USEC=1000000", *(f"{k}={v}" for k, v in env.items()),
-                   python, str(tmp_path / "exec.py"), unit["UMask"][0], workdir, python, *args]
+                   python, str(tmp_path / "exec.py"), str(tmp_path / "exec.json")]
+        allow, families, err = seccomp_spec(unit)
+        assert "sched_setscheduler" in allow and "mlockall" in allow and "mount" not in allow
+        (tmp_path / "exec.json").write_text(json.dumps({
+            "umask": unit["UMask"][0], "workdir": workdir, "allow": allow, "families": families,
+            "errno": err, "argv": [python, *args]}))
         spec = {"bind_ro": binds + [str(tmp_path)], "workdir": workdir, "argv": service}
         proc = subprocess.Popen(["unshare", "-m", "--propagation", "private", sys.executable,
                                  str(tmp_path / "sandbox.py"), json.dumps(spec)],
@@ -181,7 +254,7 @@ def test_loop_runs_in_the_units_sandbox(tmp_path: Path) -> None:
                 proc.send_signal(signal.SIGTERM)
             out, err = proc.communicate(timeout=15)
             listener.close()
-    assert "sandbox: ready" in out, err
+    assert "sandbox: ready" in out and "exec: seccomp filter loaded" in out, out + err
     assert proc.returncode == 0, err[-3000:]
     assert "Traceback" not in err and "realtime:" not in err, err[-3000:]
     assert "ReadOnly" not in err and "Permission denied" not in err, err[-3000:]
