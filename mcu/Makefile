@@ -3,9 +3,10 @@
 #   make host-asan   gcc ASan/UBSan                 -> build/host-asan/motor_ctrl
 #   make stm32f405   arm-none-eabi-gcc (Cortex-M4F) -> build/stm32f405/motor_ctrl.{elf,bin,hex,map}
 #   make lib         core as a shared library for the ctypes tests -> build/lib/libmc_core.so
+#   make lib-asan    the same under ASan/UBSan (LD_PRELOAD libasan) -> build/lib-asan/libmc_core.so
 #   make tools       frame vector checker + parser bench (plain and ASan) -> build/tools/
 #   make fuzz        clang libFuzzer over decoder + command handler -> build/fuzz/fuzz_frames
-#   make all         host host-asan stm32f405 lib tools
+#   make all         host host-asan stm32f405 lib lib-asan tools
 # Build id: the first 32 bits of SHA-256 over the sources of the image (core + board file), so the
 # same sources give the same id; written as hex to build/<board>/build_id.txt and compiled in.
 
@@ -24,14 +25,15 @@ HOST_ID   := $(call id_of,$(HOST_SRC) $(HDRS))
 STM_SRC   := $(CORE) board/stm32f405.c board/stm32f405_startup.c
 STM_ID    := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h)
 
-.PHONY: all host host-asan stm32f405 lib tools fuzz clean check-cross
+.PHONY: all host host-asan stm32f405 lib lib-asan tools fuzz clean check-cross
 
-all: host host-asan stm32f405 lib tools
+all: host host-asan stm32f405 lib lib-asan tools
 
 host: $(B)/host/motor_ctrl $(B)/host/build_id.txt
 host-asan: $(B)/host-asan/motor_ctrl $(B)/host-asan/build_id.txt
 stm32f405: check-cross $(B)/stm32f405/motor_ctrl.elf $(B)/stm32f405/build_id.txt
 lib: $(B)/lib/libmc_core.so
+lib-asan: $(B)/lib-asan/libmc_core.so
 tools: $(B)/tools/frametool $(B)/tools/frametool-asan
 fuzz: $(B)/fuzz/fuzz_frames
 
@@ -53,6 +55,11 @@ $(B)/host/build_id.txt $(B)/host-asan/build_id.txt: $(HOST_SRC) $(HDRS) Makefile
 $(B)/lib/libmc_core.so: $(CORE) board/testlib.c $(HDRS) Makefile
 	@mkdir -p $(@D)
 	$(CC) $(WARN) -Wno-missing-prototypes -O1 -g -fPIC -shared -DBUILD_ID=0x$(HOST_ID)u -o $@ $(CORE) board/testlib.c -lm
+
+# The same library under ASan/UBSan; load it with LD_PRELOAD=$$(gcc -print-file-name=libasan.so).
+$(B)/lib-asan/libmc_core.so: $(CORE) board/testlib.c $(HDRS) Makefile
+	@mkdir -p $(@D)
+	$(CC) $(WARN) -Wno-missing-prototypes $(ASAN_FLAGS) -fPIC -shared -DBUILD_ID=0x$(HOST_ID)u -o $@ $(CORE) board/testlib.c -lm
 
 $(B)/tools/frametool: tests/frametool.c protocol.c protocol.h Makefile
 	@mkdir -p $(@D)

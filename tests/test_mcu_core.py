@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import ctypes
 import math
-import struct
+import os
 
 import pytest
 
@@ -16,13 +16,15 @@ from firmware import protocol as P
 from tests.hil_sim.mcu_runner import build, build_id
 
 ST_DISARMED, ST_ARMED, ST_STOPPING, ST_FAULT, ST_ESTOP = range(5)
+# "lib-asan" runs the same tests on the ASan/UBSan build (tests/test_mcu_core_asan.py sets it)
+LIB_TARGET = os.environ.get("AINS_MCU_CORE_LIB", "lib")
 
 
 class Core:
     """The C core with its fake hardware; one instance per test (the library's state is global)."""
 
     def __init__(self) -> None:
-        lib = ctypes.CDLL(str(build("lib")))
+        lib = ctypes.CDLL(str(build(LIB_TARGET)))
         lib.mc_speed_cmd.restype = ctypes.c_float
         lib.mc_faults.restype = ctypes.c_uint16
         lib.mc_state.restype = ctypes.c_uint8

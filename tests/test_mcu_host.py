@@ -275,3 +275,37 @@ def test_lockstep_waits_for_announced_link_bytes(tmp_path):
         assert time.monotonic() - t0 >= 0.25          # it blocked for the bytes ...
         assert out.state == P.STATE_ARMED and out.time_us == 2000   # ... and handled them at t = 2 ms
         link.close()
+
+
+def test_lockstep_with_tcp_uart_and_tcp_plant():
+    from tests.hil_sim.mcu_runner import PLANT_IN, PLANT_OUT
+
+    proc = subprocess.Popen([str(build("host")), "--uart", "tcp:0", "--plant", "tcp:0", "--clock", "lockstep"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        uart = proc.stdout.readline().split()[1]
+        plant = proc.stdout.readline().split()[1]
+        assert uart.startswith("socket://127.0.0.1:") and plant.startswith("tcp:127.0.0.1:")
+        ps = socket.create_connection(("127.0.0.1", int(plant.rsplit(":", 1)[1])), timeout=5)
+        us = socket.create_connection(("127.0.0.1", int(uart.rsplit(":", 1)[1])), timeout=5)
+        arm = P.frame_bytes(P.ARM, 1)
+        us.sendall(arm)
+
+        def step(t, rx):
+            ps.sendall(PLANT_IN.pack(1, 0, 0, 12000, t, rx))
+            buf = b""
+            while len(buf) < PLANT_OUT.size:
+                buf += ps.recv(PLANT_OUT.size - len(buf))
+            return PLANT_OUT.unpack(buf)
+
+        assert step(1000, len(arm))[1] == P.STATE_ARMED
+        estop = P.frame_bytes(P.ESTOP, 2)
+        us.sendall(estop)
+        assert step(2000, len(arm) + len(estop))[1] == P.STATE_ESTOP
+        ps.close()
+        assert proc.wait(timeout=5) == 0
+        us.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -446,11 +446,17 @@ static void run_lockstep(void)
         uint64_t target = get_u64(&h.plant_in[16]);
         uint32_t want_rx = proto_get_u32(&h.plant_in[24]);
 
+        if (h.uart_listen_fd >= 0 && h.uart_fd < 0) {
+            uart_accept();              /* TCP UART: take a waiting client (non-blocking) */
+        }
         uart_pump();
         uint64_t deadline = mono_ns() + (uint64_t)LOCKSTEP_RX_WAIT_MS * 1000000u;
-        while (h.rx_total < want_rx && h.uart_fd >= 0 && mono_ns() < deadline && !stop_requested) {
-            struct pollfd pfd = {.fd = h.uart_fd, .events = POLLIN};
+        while (h.rx_total < want_rx && mono_ns() < deadline && !stop_requested) {
+            struct pollfd pfd = {.fd = h.uart_fd >= 0 ? h.uart_fd : h.uart_listen_fd, .events = POLLIN};
             (void)poll(&pfd, 1, 10);
+            if (h.uart_fd < 0 && h.uart_listen_fd >= 0) {
+                uart_accept();
+            }
             uart_pump();
         }
         if (h.rx_total < want_rx) {

@@ -52,6 +52,7 @@ PRODUCTS = {
     "host-asan": BUILD_DIR / "host-asan" / "motor_ctrl",
     "stm32f405": BUILD_DIR / "stm32f405" / "motor_ctrl.elf",
     "lib": BUILD_DIR / "lib" / "libmc_core.so",
+    "lib-asan": BUILD_DIR / "lib-asan" / "libmc_core.so",
     "tools": BUILD_DIR / "tools" / "frametool",
     "fuzz": BUILD_DIR / "fuzz" / "fuzz_frames",
     "all": BUILD_DIR / "host" / "motor_ctrl",
