@@ -154,6 +154,18 @@ def test_no_failsafe_when_not_required(tmp_path):
     with GcsLink(cfg, vehicle, overlay=overlay) as link:
         gcs = Gcs(link)
         gcs.connect()
-        time.sleep(1.0)
+        gcs.drain(1.0)                    # silent GCS: heartbeats stopped after connect
+        gcs.heartbeat()                   # and back
+        gcs.drain(0.5)
         assert vehicle.failsafes == [] and link.stats()["gcs_failsafes"] == 0
+        assert not any("failsafe" in t for t in gcs.texts)
         gcs.close()
+
+
+def test_required_gcs_that_never_appears_triggers_the_failsafe_once(tmp_path):
+    cfg, overlay = gcs_config(tmp_path, required=True, timeout_s=0.3, failsafe_action="hold")
+    vehicle = VehicleDouble()
+    with GcsLink(cfg, vehicle, overlay=overlay) as link:
+        assert wait_until(lambda: vehicle.failsafes, timeout=5)
+        time.sleep(1.0)
+        assert [a for a, _ in vehicle.failsafes] == ["hold"]

@@ -131,6 +131,7 @@ class GcsLink:
         self._reported: P.VehicleSnapshot | None = None
         self._gcs_seen_ns = now                # silence is counted from start: see docs/gcs.md
         self._gcs_present = False
+        self._gcs_check_at_boot = True         # no GCS within timeout_s of start counts as a loss
         self._failsafe_latched = False
         self._manual_at = 0
         self._manual_active = False
@@ -376,20 +377,19 @@ class GcsLink:
             self.counters["manual_timeouts"] += 1
             self.port.manual_input(0.0, 0.0, now)
             self._text(SEV_WARNING, f"MANUAL_CONTROL timeout ({self.g.manual_timeout_s} s): zero speed")
-        if now - self._gcs_seen_ns > self.g.timeout_s * S:
-            if self._gcs_present or not self._failsafe_latched:
-                self._gcs_lost()
+        if now - self._gcs_seen_ns > self.g.timeout_s * S and (self._gcs_present or self._gcs_check_at_boot):
+            self._gcs_present = self._gcs_check_at_boot = False
+            self._gcs_lost()
 
     def _gcs_lost(self) -> None:
-        first = not self._failsafe_latched
-        self._gcs_present = False
-        if self.g.required and first:
+        """Once per loss of the ground station's heartbeat (and once at boot if none came)."""
+        if not self.g.required:
+            log.info("gcs link: no ground-station heartbeat for %.1f s", self.g.timeout_s)
+        elif not self._failsafe_latched:
             self._failsafe_latched = True
             self.counters["gcs_failsafes"] += 1
             self.port.gcs_failsafe(self.g.failsafe_action)
             self._text(SEV_CRITICAL, f"GCS lost for {self.g.timeout_s} s: failsafe {self.g.failsafe_action}")
-        elif not self.g.required:
-            self._failsafe_latched = True   # nothing to do; remember so this runs once per loss
 
     def _report_changes(self, s: P.VehicleSnapshot) -> None:
         old = self._reported
