@@ -299,6 +299,8 @@ def plan_install(t: Target) -> list[Step]:
         if _systemd_running(t):
             steps.append(Step("systemctl daemon-reload",
                               lambda: _run(["systemctl", "daemon-reload"]), True))
+        elif t.live:
+            steps.append(Step("systemctl daemon-reload: skipped (systemd is not running here)"))
     return steps
 
 
