@@ -140,7 +140,7 @@ def test_plan_erases_only_covered_sectors() -> None:
                                Segment(0x0801_0000, b"\x00" * 4)))
     plan = make_plan(image, STM32F405, "app", verify=False, go=False)
     assert [s.index for s in plan.sectors] == [0, 1, 4]
-    assert plan.blocks[-2:] == ((0x0800_4000, 4), (0x0801_0000, 4))
+    assert [(a, len(d)) for a, d in plan.blocks[-2:]] == [(0x0800_4000, 4), (0x0801_0000, 4)]
     assert len(plan.blocks) == 64 + 1 + 1
     assert plan.go is None and not plan.verify
     go_plan = make_plan(image, STM32F405, "app", verify=False, go=True)
@@ -160,3 +160,11 @@ def test_plan_last_sector_boundary() -> None:
 def test_plan_rejects_images_not_in_flash(segment: Segment, message: str) -> None:
     with pytest.raises(ImageError, match=message):
         make_plan(Image("fw.bin", "bin", (segment,)), STM32F405, "app", False, False)
+
+
+def test_plan_skips_blocks_of_erased_value_but_verifies_them() -> None:
+    data = b"\x01" * 256 + b"\xff" * 512 + b"\x02" * 10
+    plan = make_plan(Image("x", "bin", (Segment(0x0800_0000, data),)), STM32F405, "app", True, False)
+    assert [(a, len(d)) for a, d in plan.blocks] == [(0x0800_0000, 256), (0x0800_0300, 12)]
+    assert plan.skipped == 2 and plan.image.size == 780  # verify covers the whole padded image
+    assert "2 all-0xFF blocks skipped" in plan.lines()[2]

@@ -17,7 +17,8 @@ class Plan:
     chip: Chip
     erase: str                         # "app" (covered sectors), "all" (mass erase), "none"
     sectors: tuple[Sector, ...]        # erased when erase == "app"
-    blocks: tuple[tuple[int, int], ...]  # (address, length) of each WRITE, in order
+    blocks: tuple[tuple[int, bytes], ...]  # (address, data) of each WRITE, in order
+    skipped: int                       # blocks of all 0xFF not written (erased flash holds them)
     verify: bool
     go: int | None                     # GO address, only reached after a good verify
 
@@ -36,7 +37,9 @@ class Plan:
                 ",".join(str(s.index) for s in self.sectors),
                 sum(s.size for s in self.sectors) // 1024,
                 self.sectors[0].start, self.sectors[-1].end - 1))
-        out.append("write: %d bytes in %d blocks of up to %d bytes" % (img.size, len(self.blocks), BLOCK))
+        out.append("write: %d bytes in %d blocks of up to %d bytes%s" % (
+            sum(len(d) for _, d in self.blocks), len(self.blocks), BLOCK,
+            ", %d all-0xFF blocks skipped" % self.skipped if self.skipped else ""))
         out.append("verify: %s" % ("read back %d bytes" % img.size if self.verify else "no"))
         out.append("go: %s" % ("0x%08X (after a good verify)" % self.go if self.go is not None else "no"))
         return out
@@ -52,7 +55,11 @@ def make_plan(image: Image, chip: Chip, erase: str, verify: bool, go: bool) -> P
                              % (image.path, seg.address, seg.end - 1, chip.name,
                                 chip.flash_base, chip.flash_end - 1))
     aligned = word_aligned(image)
-    blocks = tuple((seg.address + off, min(BLOCK, len(seg.data) - off))
-                   for seg in aligned.segments for off in range(0, len(seg.data), BLOCK))
+    # A block of 0xFF is skipped: programming 0xFF clears no bit, so it cannot change flash
+    # (erased or not); verify still reads it back.
+    all_blocks = [(seg.address + off, seg.data[off:off + BLOCK])
+                  for seg in aligned.segments for off in range(0, len(seg.data), BLOCK)]
+    blocks = tuple(b for b in all_blocks if b[1].count(0xFF) != len(b[1]))
     sectors = tuple(chip.sectors_for(aligned.ranges())) if erase == "app" else ()
-    return Plan(aligned, chip, erase, sectors, blocks, verify or go, aligned.base if go else None)
+    return Plan(aligned, chip, erase, sectors, blocks, len(all_blocks) - len(blocks),
+                verify or go, aligned.base if go else None)

@@ -71,21 +71,17 @@ def _erase(plan: Plan, session: Session, progress: Progress) -> None:
 
 
 def _write(plan: Plan, session: Session, progress: Progress) -> None:
-    data = {s.address: s.data for s in plan.image.segments}
+    total = sum(len(d) for _, d in plan.blocks)
     done = 0
-    progress.start("write", plan.image.size)
-    seg_addr = plan.image.segments[0].address
-    for addr, n in plan.blocks:
-        if addr in data:
-            seg_addr = addr
-        off = addr - seg_addr
+    progress.start("write", total)
+    for addr, data in plan.blocks:
         try:
-            session.write_memory(addr, data[seg_addr][off:off + n])
+            session.write_memory(addr, data)
         except LinkError as exc:
             progress.finish()
             raise type(exc)("write stopped at 0x%08X after %d of %d bytes: %s"
-                            % (addr, done, plan.image.size, exc)) from exc
-        done += n
+                            % (addr, done, total, exc)) from exc
+        done += len(data)
         progress.update(done)
     progress.finish()
 
