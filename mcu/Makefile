@@ -2,13 +2,15 @@
 #   make host        gcc -O2                       -> build/host/motor_ctrl
 #   make host-asan   gcc ASan/UBSan                 -> build/host-asan/motor_ctrl
 #   make stm32f405   arm-none-eabi-gcc (Cortex-M4F) -> build/stm32f405/motor_ctrl.{elf,bin,hex,map}
+#   make netduinoplus2  the same core for QEMU's netduinoplus2 (-DBOARD_QEMU; USART1 only so far)
 #   make lib         core as a shared library for the ctypes tests -> build/lib/libmc_core.so
 #   make lib-asan    the same under ASan/UBSan (LD_PRELOAD libasan) -> build/lib-asan/libmc_core.so
 #   make tools       frame vector checker + parser bench (plain and ASan) -> build/tools/
 #   make fuzz        clang libFuzzer over decoder + command handler -> build/fuzz/fuzz_frames
 #   make all         host host-asan stm32f405 lib lib-asan tools
-# Build id: the first 32 bits of SHA-256 over the sources of the image (core + board file), so the
-# same sources give the same id; written as hex to build/<board>/build_id.txt and compiled in.
+# Build id: the first 32 bits of SHA-256 over the board name, the image's sources (core + board
+# files) and this Makefile, so the same sources give the same id; written as hex to
+# build/<board>/build_id.txt and compiled in (HELLO reports it; symbol mc_build_id in the ELF).
 
 CC        ?= gcc
 CLANG     ?= clang
@@ -18,20 +20,21 @@ CORE      := motor_ctrl.c protocol.c control.c params.c
 HDRS      := motor_ctrl.h protocol.h control.h params.h hal.h
 B         := build
 
-id_of = $(shell cat $(1) | sha256sum | cut -c1-8)
+id_of = $(shell (echo $(2); cat $(1)) | sha256sum | cut -c1-8)
 
 HOST_SRC  := $(CORE) board/host.c
-HOST_ID   := $(call id_of,$(HOST_SRC) $(HDRS))
+HOST_ID   := $(call id_of,$(HOST_SRC) $(HDRS) Makefile,host)
 STM_SRC   := $(CORE) board/stm32f405.c board/stm32f405_startup.c
-STM_ID    := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h)
+STM_ID    := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile,stm32f405)
 
-.PHONY: all host host-asan stm32f405 lib lib-asan tools fuzz clean check-cross
+.PHONY: all host host-asan stm32f405 netduinoplus2 lib lib-asan tools fuzz clean check-cross
 
 all: host host-asan stm32f405 lib lib-asan tools
 
 host: $(B)/host/motor_ctrl $(B)/host/build_id.txt
 host-asan: $(B)/host-asan/motor_ctrl $(B)/host-asan/build_id.txt
 stm32f405: check-cross $(B)/stm32f405/motor_ctrl.elf $(B)/stm32f405/build_id.txt
+netduinoplus2: check-cross $(B)/netduinoplus2/motor_ctrl.elf $(B)/netduinoplus2/build_id.txt
 lib: $(B)/lib/libmc_core.so
 lib-asan: $(B)/lib-asan/libmc_core.so
 tools: $(B)/tools/frametool $(B)/tools/frametool-asan
@@ -96,6 +99,18 @@ $(B)/stm32f405/motor_ctrl.elf: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32
 $(B)/stm32f405/build_id.txt: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile
 	@mkdir -p $(@D)
 	@echo $(STM_ID) > $@
+
+QEMU_ID := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile,netduinoplus2)
+$(B)/netduinoplus2/motor_ctrl.elf: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile
+	@mkdir -p $(@D)
+	$(CROSS)gcc $(filter-out -DBUILD_ID=%,$(STM_CFLAGS)) -DBUILD_ID=0x$(QEMU_ID)u -DBOARD_QEMU \
+	    -DBOARD_ID=BOARD_NETDUINOPLUS2 -T board/stm32f405.ld -nostartfiles --specs=nano.specs \
+	    --specs=nosys.specs -Wl,--gc-sections -Wl,-Map=$(B)/netduinoplus2/motor_ctrl.map -o $@ $(STM_SRC) -lm
+	$(CROSS)objcopy -O binary $@ $(B)/netduinoplus2/motor_ctrl.bin
+
+$(B)/netduinoplus2/build_id.txt: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile
+	@mkdir -p $(@D)
+	@echo $(QEMU_ID) > $@
 
 clean:
 	rm -rf $(B)

@@ -13,8 +13,9 @@
  * Boot    ENTER_BOOTLOADER: a magic word in .noinit + software reset; the reset handler jumps to
  *         the ROM bootloader at 0x1FFF0000 before anything (the IWDG included) is started.
  *
- * A QEMU netduinoplus2 variant (later) reuses this file with -DBOARD_QEMU: no waiting on RCC ready
- * bits (RCC is not emulated), no GPIO/IWDG set-up, and its plant port on USART2. */
+ * QEMU netduinoplus2 (make netduinoplus2) reuses this file with -DBOARD_QEMU: no waiting on RCC
+ * ready bits (RCC is not emulated), no GPIO/IWDG set-up, polled UART TX (QEMU raises no TXE
+ * interrupt), encoders read 0. Its plant port on USART2 is a later issue. */
 #include <stdbool.h>
 #include <stdint.h>
 #include <string.h>
@@ -323,8 +324,15 @@ void hal_outputs_write(int16_t out_a, int16_t out_b)
 
 void hal_encoders_read(int32_t *enc_a, int32_t *enc_b)
 {
+#ifndef BOARD_QEMU
     *enc_a = (int32_t)TIM_CNT(TIM2_BASE);
     *enc_b = (int32_t)TIM_CNT(TIM5_BASE);
+#else
+    /* QEMU's timers have no encoder mode (they would count the clock): the counts will come
+     * from the plant port on USART2 (later issue); until then the wheels stand still. */
+    *enc_a = 0;
+    *enc_b = 0;
+#endif
 }
 
 uint16_t hal_battery_mv(void)
