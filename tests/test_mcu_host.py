@@ -309,3 +309,24 @@ def test_lockstep_with_tcp_uart_and_tcp_plant():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_realtime_watchdog_trips_when_setpoints_stop(tmp_path):
+    """Realtime clock: no timing asserted, only that silence ends in a latched timeout fault."""
+    with HostMcu(tmp_path, clock="realtime") as mcu:
+        link = Link(mcu.link_path)
+        link.send(P.ARM)
+        link.send(P.SETPOINT, P.setpoint_payload(300, 0))
+        deadline = time.monotonic() + 10.0
+        out = None
+        while time.monotonic() < deadline:
+            mcu.send_plant(0, 0)
+            time.sleep(0.02)
+            out = mcu.latest() or out
+            if out and out.state == P.STATE_FAULT:
+                break
+        assert out and out.state == P.STATE_FAULT and out.faults == P.FAULT_COMMAND_TIMEOUT
+        assert (out.out_a, out.out_b) == (0, 0)
+        ev = P.FaultEvent().decode(link.wait_for(P.FAULT)[2])
+        assert ev.fault == P.FAULT_COMMAND_TIMEOUT
+        link.close()
