@@ -74,17 +74,17 @@ class VehiclePort(Protocol):
 MODE_NUMBERS: dict[str, int] = {"MANUAL": 0, "HOLD": 4, "FOLLOW_LINE": 10}
 MODE_NAMES: dict[int, str] = {n: name for name, n in MODE_NUMBERS.items()}
 
-# Vehicle states (HEARTBEAT.custom_mode). States that are modes share the mode's number.
+# Vehicle states (HEARTBEAT.custom_mode): the names of firmware/vehicle_state.py. A state that is
+# what a mode does shares the mode's number, so MAVProxy's prompt reads HOLD / AUTO / MANUAL.
 STATE_NUMBERS: dict[str, int] = {
     **MODE_NUMBERS,
-    "BOOT": 16,          # ArduPilot Rover's INITIALISING
+    "FOLLOWING": 10,     # = FOLLOW_LINE (Rover AUTO): armed, line seen, driving
+    "STOPPED": 4,        # = HOLD: armed, zero speed (hold mode, or the line lost too long)
+    "BOOT": 16,          # Rover's INITIALISING: waiting for the MCU
     "READY": 20,         # healthy, disarmed
-    "ARMED": 21,         # armed, no mode running yet
-    "LINE_LOST": 22,     # following, line not seen (reduced speed, then stop)
-    "STOPPING": 23,
-    "FAULT": 24,
-    "ESTOP": 25,
-    "SHUTDOWN": 26,
+    "ARMING": 21,        # ARM sent, waiting for the MCU to report ARMED
+    "LINE_LOST": 22,     # following, line not seen: last curvature at reduced speed, then STOPPED
+    "FAULT": 24,         # camera, link or MCU fault: zero speed, disarmed
 }
 STATE_UNKNOWN = 255      # a state name not in the table (the STATUSTEXT still names it)
 
