@@ -13,6 +13,7 @@ then traces allocations over the rest and prints one JSON line `{"alloc": {...}}
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import gc
 import json
 import logging
@@ -626,30 +627,42 @@ def main(argv: list[str] | None = None, command: str = "run") -> int:
 
 
 def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
-    """Run `warmup` ticks, then `max_ticks - warmup` under tracemalloc; what stayed allocated."""
+    """Run `warmup` ticks, then `max_ticks - warmup` under tracemalloc; what stayed allocated.
+
+    Values the tick keeps (ints in records: timestamps, counters) are replaced every tick; those
+    made before tracing began are untraced, so the first traced ticks look like growth. A traced
+    warm-up of up to 2000 ticks runs first; the figures are the change of live memory (snapshot
+    difference, tracemalloc's own objects excluded) over the measured ticks. `pool_bytes` is the
+    part that went into the link decoder's lazily grown Frame pool (bounded by Decoder.POOL, grows
+    when a poll meets a bigger burst than ever before, e.g. after a stall).
+    """
     loop.run(warmup)
     measured = max(max_ticks - warmup, 1)
     gc_before = loop.gc_collections
     frame_bytes = loop.frame.nbytes
-    tracemalloc.start(10)
-    # Values the tick keeps (ints in records: timestamps, counters) are replaced each tick; the
-    # ones made before tracing began are not traced, so the first traced ticks look like growth.
-    # Run a short traced warm-up first, then measure the change of live memory over the run.
-    loop.run(min(200, measured))
-    snap0 = tracemalloc.take_snapshot()
+    fnmatch.fnmatch(tracemalloc.__file__, tracemalloc.__file__)   # compile the filter's regex
+    tracemalloc.start(4)                                         # before tracing: not ours
+    loop.run(min(2000, measured))
+    ignore = [tracemalloc.Filter(False, tracemalloc.__file__)]
+    snap0 = tracemalloc.take_snapshot().filter_traces(ignore)
     base, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
     ran = loop.run(measured)
-    current, peak = tracemalloc.get_traced_memory()
-    top = []
-    if current != base:                     # where it went: the largest differences first
-        diff = tracemalloc.take_snapshot().compare_to(snap0, "lineno")
-        top = ["%+d B %+d blocks at %s:%d" % (st.size_diff, st.count_diff,
-                                              st.traceback[-1].filename, st.traceback[-1].lineno)
-               for st in diff[:6] if st.size_diff]
+    _, peak = tracemalloc.get_traced_memory()
+    snap1 = tracemalloc.take_snapshot().filter_traces(ignore)
     tracemalloc.stop()
+    diff = snap1.compare_to(snap0, "lineno")
+    net = sum(st.size_diff for st in diff)
+    pool = sum(st.size_diff for st in diff
+               if st.traceback[-1].filename.endswith("firmware/protocol.py")
+               and any(f.filename.endswith("firmware/protocol.py") and 399 <= f.lineno <= 410
+                       for f in st.traceback))
+    top = ["%+d B %+d blocks at %s:%d" % (st.size_diff, st.count_diff,
+                                          st.traceback[-1].filename.rsplit("/", 2)[-1],
+                                          st.traceback[-1].lineno)
+           for st in diff[:6] if st.size_diff]
     return {"ticks": ran, "warm": loop.warm, "state": VS.STATE_NAMES[loop.sm.state],
-            "net_bytes": current - base, "peak_bytes": peak - base, "frame_bytes": frame_bytes,
-            "bytes_per_tick": (current - base) / ran if ran else 0.0,
+            "net_bytes": net, "pool_bytes": pool, "peak_bytes": peak - base,
+            "frame_bytes": frame_bytes, "bytes_per_tick": net / ran if ran else 0.0,
             "gc_collections": loop.gc_collections - gc_before, "gc_enabled": gc.isenabled(),
             "frames": loop.frames, "top": top}

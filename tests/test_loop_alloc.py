@@ -1,0 +1,41 @@
+"""The steady-state tick allocates nothing: ≥ 10,000 ticks of the real loop (replay camera at
+500 fps, host MCU build on a pty) under tracemalloc, through `python -m firmware --alloc-check`."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.hil_sim.mcu_runner import HostMcu, build
+from tests.test_loop_run import REPO, make_frames, write_config
+
+MEASURED = 10_000
+WARMUP = 1_500
+
+
+@pytest.mark.timeout(240)
+def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path):
+    build("host")
+    frames = make_frames(tmp_path / "f", "L" * 12)
+    with HostMcu(tmp_path / "mcu", plant=False) as mcu:
+        cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path,
+                           camera={"replay_fps": 500.0},
+                           link={"baud": 1000000, "link_timeout_ms": 2000},
+                           loop={"rate_hz": 500.0, "status_period_s": 1.0})
+        total = WARMUP + 2000 + MEASURED                 # warm-up, traced warm-up, measured
+        r = subprocess.run([sys.executable, "-m", "firmware", "--config", str(cfg),
+                            "--max-ticks", str(total), "--alloc-check", str(WARMUP)],
+                           cwd=REPO, capture_output=True, text=True, timeout=220)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout.strip().splitlines()[-1])["alloc"]
+    assert rep["warm"] and rep["state"] == "FOLLOWING", rep
+    assert rep["ticks"] >= MEASURED
+    assert rep["frames"] >= MEASURED // 2                 # the ticks really ran the vision
+    # Python ints held in records are replaced every tick, so live-memory accounting has a few
+    # dozen bytes of phase noise; one leaked int per tick would be 280,000 B here.
+    net = rep["net_bytes"] - rep["pool_bytes"]
+    assert net <= 2048, rep
+    assert rep["peak_bytes"] - rep["pool_bytes"] < rep["frame_bytes"] // 4, rep   # no frame copy
+    assert rep["gc_collections"] == 0 and rep["gc_enabled"] is False, rep
