@@ -107,8 +107,8 @@ class FastPipeline:
         if len(ranges) == 2:   # red: the hue wraps round 0, two ranges OR-ed
             cv2.inRange(self._hsv, ranges[1][0], ranges[1][1], dst=self._mask2)
             cv2.bitwise_or(self._mask, self._mask2, dst=self._mask)
-        if cv2.countNonZero(self._mask) * self._cell_area < self._min_area:
-            n = 0   # too few samples for any blob to count: skip the labelling
+        if not cv2.countNonZero(self._mask):
+            n = 0   # nothing of this colour: skip the labelling
         else:
             n, _, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
                 self._mask, 8, cv2.CV_32S, _CCL, labels)
