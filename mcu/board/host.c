@@ -37,7 +37,7 @@
 #define PLANT_STEP    1u
 #define PLANT_OUTPUTS 2u
 #define RX_RING  16384u
-#define TX_QUEUE 65536u
+#define TX_QUEUE 4096u   /* like a UART: what nobody reads is soon lost, not kept for later */
 #define LOCKSTEP_RX_WAIT_MS 2000
 
 typedef enum { MODE_REALTIME, MODE_LOCKSTEP } clock_mode_t;
