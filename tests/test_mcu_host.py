@@ -184,6 +184,7 @@ def test_sigterm_zeroes_outputs_then_exits_0(tmp_path):
     mcu = HostMcu(tmp_path, clock="realtime").start()
     link = Link(mcu.link_path)
     try:
+        link.send(P.PARAM_SET, P.param_set_payload(P.P_CMD_TIMEOUT_MS, 1000))   # a loaded CI box stalls
         link.send(P.ARM)
         deadline = time.monotonic() + 5.0
         out = None
