@@ -28,6 +28,7 @@ class BootLink:
         self._buffered = 0
         self._rx_clock = 0.0  # when the last received byte finished arriving
         self._tx_clock = 0.0  # when the last sent byte finished leaving
+        self._consumed_at = 0.0  # arrival time of the last byte handed to the protocol
         self.rx_count = 0     # bytes seen on the wire from the host (dropped ones included)
         self.tx_count = 0
         self.stalled = False
@@ -78,6 +79,7 @@ class BootLink:
                 chunk[0] = chunk[0][take:]
         self._buffered -= n
         self._wait_until(arrival)
+        self._consumed_at = arrival
         return bytes(out)
 
     def read_byte(self) -> int:
@@ -95,7 +97,10 @@ class BootLink:
     def write(self, data: bytes) -> None:
         if self.stalled:
             return
-        self._tx_clock = max(self._tx_clock, time.monotonic()) + len(data) * self._byte_time
+        # A reply starts when the request's last byte arrived (the ROM answers at once), not when
+        # this process woke up: the sleep's overshoot is not added to every round trip.
+        start = max(self._tx_clock, self._consumed_at) if self._byte_time else 0.0
+        self._tx_clock = start + len(data) * self._byte_time
         self._wait_until(self._tx_clock)
         view = memoryview(data)
         while view:
