@@ -179,7 +179,8 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
 # ---- the HIL run: real MCU host build in lockstep, vehicle computer in process or in the loop program --
 
 PROXY_WAIT_S = 3.0              # how long the proxy waits for bytes the computer said it wrote
-LOOP_ATTACH_S = 60.0            # the vehicle program's start-up (imports OpenCV, numpy) on a busy machine
+LOOP_ATTACH_S = 60.0
+LOOP_TICK_S = 20.0              # one tick of the vehicle program may take this long (wall) before we give up            # the vehicle program's start-up (imports OpenCV, numpy) on a busy machine
 MCU_ARMED = 1
 
 
@@ -427,6 +428,8 @@ class LoopProcess:
         self.period_us = world.frame_period_us
         self.next_tick_us = 0
         self.ticks = 0
+        self._waiting = 0
+        self._blocked = False
 
     def log_tail(self, n: int = 1200) -> str:
         try:
@@ -436,29 +439,61 @@ class LoopProcess:
 
     @property
     def blocked(self) -> bool:
-        return self.bridge.loop_blocked
+        """The loop is inside a blocking MCU exchange (boot): step the MCU without waiting for bytes."""
+        return self._blocked
+
+    def _tick_done(self, seq: int) -> bool:
+        """Spin until the loop finished tick `seq` (True) or blocked inside it (False)."""
+        from firmware.hal.sim_shm import W_TICK_DONE
+        b = self.bridge
+        deadline = time.monotonic() + LOOP_TICK_S
+        n = 0
+        while int(b._h[W_TICK_DONE]) < seq:     # no public non-blocking accessor for this word yet
+            if b.loop_blocked:
+                return False
+            n += 1
+            if n > 50:
+                time.sleep(0.0002)
+                if n % 500 == 0 and self.proc.poll() is not None:
+                    raise RuntimeError(f"the vehicle program exited ({self.proc.returncode}); "
+                                       f"log: {self.log_tail()}")
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the vehicle program did not finish tick {seq} within "
+                                       f"{LOOP_TICK_S:g} s; log: {self.log_tail()}")
+        return True
 
     def step(self, world, mcu_state: int) -> int:
         """Tick the loop when a frame arrives (or a frame period passed without one); returns its tx total."""
         if self.proc.poll() is not None:
             raise RuntimeError(f"the vehicle program exited ({self.proc.returncode}); log: {self.log_tail()}")
-        if self.bridge.loop_blocked:
-            world.armed_us = world.t_us
-            return self.bridge.tx_bytes_total
-        if mcu_state != MCU_ARMED and world.recorder.moving_since is None:
-            world.armed_us = world.t_us
+        b = self.bridge
         t = world.t_us
+        if mcu_state != MCU_ARMED and world.recorder.moving_since is None:
+            world.armed_us = t
+        if self._waiting:
+            self._blocked = not self._tick_done(self._waiting)
+            if not self._blocked:
+                self._waiting = 0
+            return b.tx_bytes_total
+        if b.loop_blocked:
+            self._blocked = True
+            return b.tx_bytes_total
         got = world.take_frame()
         if got is not None:
             frame, cap_ns = got
-            seq = self.bridge.publish(frame, cap_ns, t * 1000)
+            seq = b.publish(frame, cap_ns, t * 1000)
         elif t >= self.next_tick_us:
-            seq = self.bridge.advance(t * 1000)
+            seq = b.advance(t * 1000)
         else:
-            return self.bridge.tx_bytes_total
+            self._blocked = False
+            return b.tx_bytes_total
         self.next_tick_us = t + self.period_us
         self.ticks += 1
-        return self.bridge.wait_tick_done(seq, timeout_s=10.0)
+        self._waiting = seq
+        self._blocked = not self._tick_done(seq)
+        if not self._blocked:
+            self._waiting = 0
+        return b.tx_bytes_total
 
     def stats(self) -> dict:
         return {"loop_ticks": self.ticks, "loop_state": self.bridge.loop_state}

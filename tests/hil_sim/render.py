@@ -25,6 +25,8 @@ SHADE_ONE = 128.0           # texture channel value meaning "x1.0" (pattern and 
 LIGHT_ONE = 100.0           # light channel value meaning "x1.0" (room for up to x2.55)
 WALL_BGR = (90.0, 90.0, 90.0)
 # OpenCV puts pixel (i, j)'s centre at (i, j); the camera model at (i + 0.5, j + 0.5).
+# Half-resolution image coordinates (OpenCV centres) from full-resolution ones.
+_HALF_FROM_FULL = np.array([[0.5, 0.0, -0.25], [0.0, 0.5, -0.25], [0.0, 0.0, 1.0]])
 _OPENCV_FROM_MODEL = np.array([[1.0, 0.0, -PIXEL_CENTRE], [0.0, 1.0, -PIXEL_CENTRE], [0.0, 0.0, 1.0]])
 
 
@@ -40,18 +42,30 @@ class Renderer:
         self._bake_floor()
         self._prepare_tape()
         h, w = self.h, self.w
-        self.tex_view = np.zeros((h, w, 3), np.uint8)
+        self.floor_half = np.zeros((h // 2, w // 2, 3), np.uint8)
+        self.aux_half = np.zeros((h // 2, w // 2, 2), np.uint8)
+        self.floor_view = np.zeros((h, w, 3), np.uint8)
+        self.aux_view = np.zeros((h, w, 2), np.uint8)
+        self.light = np.zeros((h, w), np.uint8)
+        self.wear = np.zeros((h, w), np.uint8)
+        self.light3 = np.zeros((h, w, 3), np.uint8)
         self.mask = np.zeros((h, w), np.uint8)
-        self.dmask = {c: np.zeros((h, w), np.uint8) for c in self.distractor_colors}
-        self.f_shade = np.zeros((h, w), np.float32)
-        self.f_light = np.zeros((h, w), np.float32)
-        self.f_m = np.zeros((h, w), np.float32)
-        self.f_img = np.zeros((h, w, 3), np.float32)
-        self.f_tmp = np.zeros((h, w, 3), np.float32)
+        self.dmask = np.zeros((h, w), np.uint8)
+        self.w_tape = np.zeros((h, w), np.float32)
+        self.w_floor = np.zeros((h, w), np.float32)
+        self.tape_img = np.zeros((h, w, 3), np.uint8)
         self.frame = np.zeros((h, w, 3), np.uint8)
-        self.noise_bank = (self.rng.standard_normal((h + 97, w, 3)) * noise_sigma).astype(np.float32)
-        self.floor_bgr = np.array(course.floor_bgr, np.float32)
-        self.line_bgr = np.array(course.line_bgr, np.float32)
+        self.line_fill = np.empty((h, w, 3), np.uint8)
+        self.line_fill[:] = course.line_bgr
+        self.color_fill = {}
+        for name in self.distractor_colors:
+            img = np.empty((h, w, 3), np.uint8)
+            img[:] = TAPE_BGR[name]
+            self.color_fill[name] = img
+        # Sensor noise: a bank of rows split into its positive and negative parts (saturating adds).
+        noise = self.rng.standard_normal((h + 97, w, 3)) * noise_sigma
+        self.noise_pos = np.clip(np.round(noise), 0, 255).astype(np.uint8)
+        self.noise_neg = np.clip(np.round(-noise), 0, 255).astype(np.uint8)
         self.sky_rows = int(min(h, max(0, math.ceil(self.model.horizon_v + 1.0))))
 
     # ---- one-time preparation ------------------------------------------------------------------
@@ -94,7 +108,9 @@ class Renderer:
             worn = cv2.GaussianBlur(rng.standard_normal((rows, cols)).astype(np.float32), (0, 0), 0.8)
             cut = np.quantile(worn, 1.0 - c.wear)
             wear[worn > cut] = 40.0
-        self.floor_tex = np.dstack([shade, light, wear]).astype(np.uint8)
+        lit = (shade / SHADE_ONE * light / LIGHT_ONE)[:, :, None] * np.array(c.floor_bgr, np.float32)
+        self.floor_tex = np.clip(lit, 0, 255).astype(np.uint8)              # the lit floor, BGR
+        self.aux_tex = np.dstack([light, wear]).astype(np.uint8)            # light (for the tape), wear
         self.T_world_from_tex = np.array([[px, 0.0, x0], [0.0, -px, y1], [0.0, 0.0, 1.0]])
 
     def _prepare_tape(self) -> None:
@@ -145,6 +161,23 @@ class Renderer:
             poly = np.clip(poly, -1e5, 1e5)
             cv2.fillPoly(mask, [np.round(poly * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
 
+    def _blend(self, fill: np.ndarray, mask: np.ndarray, wear: np.ndarray | None) -> None:
+        """frame = tape * w + frame * (1 - w), w = coverage (x wear); the tape lit by the local light.
+        Only over the bounding box of the mask (views of the array, no copies)."""
+        x, y, w, h = cv2.boundingRect(mask)
+        if w == 0 or h == 0:
+            return
+        rows, cols = slice(y, y + h), slice(x, x + w)
+        tape, frame = self.tape_img[rows, cols], self.frame[rows, cols]
+        wt, wf = self.w_tape[rows, cols], self.w_floor[rows, cols]
+        cv2.multiply(fill[rows, cols], self.light3[rows, cols], dst=tape, scale=1.0 / LIGHT_ONE)
+        if wear is not None:
+            cv2.multiply(mask[rows, cols], wear[rows, cols], dst=wt, scale=1.0 / (255.0 * 255.0), dtype=cv2.CV_32F)
+        else:
+            cv2.multiply(mask[rows, cols], 1.0, dst=wt, scale=1.0 / 255.0, dtype=cv2.CV_32F)
+        cv2.subtract(1.0, wt, dst=wf)
+        cv2.blendLinear(tape, frame, wt, wf, dst=frame)
+
     def render(self, x: float, y: float, heading: float, exposure: float = 1.0,
                black: bool = False) -> np.ndarray:
         """The camera frame (BGR uint8) for the vehicle reference point at (x, y) facing `heading`."""
@@ -152,8 +185,17 @@ class Renderer:
             self.frame[:] = 0
             return self.frame
         H = self.img_from_world(x, y, heading)
-        cv2.warpPerspective(self.floor_tex, H @ self.T_world_from_tex, (self.w, self.h), dst=self.tex_view,
+        # The floor is smooth at its 1 cm texel: warp it at half resolution and scale up (4x fewer
+        # texture lookups); the tape's edges are drawn at full resolution below.
+        Ht = _HALF_FROM_FULL @ H @ self.T_world_from_tex
+        half = (self.w // 2, self.h // 2)
+        cv2.warpPerspective(self.floor_tex, Ht, half, dst=self.floor_half,
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        cv2.warpPerspective(self.aux_tex, Ht, half, dst=self.aux_half,
+                            flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        cv2.resize(self.floor_half, (self.w, self.h), dst=self.floor_view, interpolation=cv2.INTER_LINEAR)
+        cv2.resize(self.aux_half, (self.w, self.h), dst=self.aux_view, interpolation=cv2.INTER_LINEAR)
+        cv2.split(self.aux_view, [self.light, self.wear])
         # Cull: only chunks near the camera's field of view can appear.
         m = self.model
         ch, sh = math.cos(heading), math.sin(heading)
@@ -169,22 +211,15 @@ class Renderer:
             depth_r = m.depth(ch * (R[:, 0] - x) + sh * (R[:, 1] - y), 0.0)
             ok = self.tape_on[a:b] & (depth_l > MIN_DEPTH_M) & (depth_r > MIN_DEPTH_M)
             self._fill_runs(self.mask, H, L, R, ok)
-        tv = self.tex_view
-        np.multiply(tv[:, :, 0], 1.0 / SHADE_ONE, out=self.f_shade, casting="unsafe")
-        np.multiply(tv[:, :, 1], exposure / LIGHT_ONE, out=self.f_light, casting="unsafe")
-        # Tape coverage x wear (worn spots show the floor through the tape).
-        np.multiply(self.mask, 1.0 / 255.0, out=self.f_m, casting="unsafe")
-        self.f_m *= tv[:, :, 2]
-        self.f_m *= 1.0 / 255.0
-        img, tmp = self.f_img, self.f_tmp
-        # floor * shade * (1 - m) + tape * m
-        np.multiply(self.f_shade[:, :, None], self.floor_bgr, out=img)
-        np.subtract(self.line_bgr, img, out=tmp)
-        tmp *= self.f_m[:, :, None]
-        img += tmp
+        # The tape's colour under the local light; then blend it over the floor by coverage x wear.
+        cv2.cvtColor(self.light, cv2.COLOR_GRAY2BGR, dst=self.light3)
+        img = self.frame
+        np.copyto(img, self.floor_view)
+        self._blend(self.line_fill, self.mask, self.wear)
         for color in self.distractor_colors:
-            dm = self.dmask[color]
+            dm = self.dmask
             dm[:] = 0
+            drawn = False
             for col, poly in self.distractor_polys:
                 if col != color:
                     continue
@@ -195,16 +230,15 @@ class Renderer:
                     continue    # partly behind the lens plane: out of view for any usable pitch
                 cv2.fillPoly(dm, [np.round(np.clip(self._project(H, poly), -1e5, 1e5) * 16).astype(np.int32)],
                              255, cv2.LINE_AA, shift=4)
-            np.multiply(dm, 1.0 / 255.0, out=self.f_m, casting="unsafe")
-            np.subtract(np.array(TAPE_BGR[color], np.float32), img, out=tmp)
-            tmp *= self.f_m[:, :, None]
-            img += tmp
-        img *= self.f_light[:, :, None]
+                drawn = True
+            if drawn:
+                self._blend(self.color_fill[color], dm, None)
+        if exposure != 1.0:
+            cv2.convertScaleAbs(img, dst=img, alpha=exposure)
         if self.noise_sigma > 0:
-            r = int(self.rng.integers(0, self.noise_bank.shape[0] - self.h))
-            img += self.noise_bank[r:r + self.h]
+            r = int(self.rng.integers(0, self.noise_pos.shape[0] - self.h))
+            cv2.add(img, self.noise_pos[r:r + self.h], dst=img)
+            cv2.subtract(img, self.noise_neg[r:r + self.h], dst=img)
         if self.sky_rows > 0:
             img[:self.sky_rows] = WALL_BGR
-        np.clip(img, 0, 255, out=img)
-        self.frame[:] = img     # float -> uint8 cast into the preallocated frame
         return self.frame

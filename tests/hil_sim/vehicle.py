@@ -49,7 +49,10 @@ class Vehicle:
         self.slide_s = 0.0
         self.max_lat_acc = 0.0
         self.rng = np.random.default_rng(seed)
-        self._noise = np.zeros(2)
+        self._wl = self._wr = 0.0
+        self._na = self._nb = 0.0
+        self._draws = np.zeros((0, 2))
+        self._ni = 0
 
     # ---- decoding the MCU outputs ------------------------------------------------------------------
 
@@ -81,18 +84,28 @@ class Vehicle:
         else:
             targets = (self._motor_target(out_a / 1000.0), self._motor_target(out_b / 1000.0))
         alpha = dt / (p.motor_tau_s + dt)
-        for i in (0, 1):
-            self.wheel[i] += alpha * (targets[i] - self.wheel[i])
-        self.travel += self.wheel * dt
+        wl = self._wl + alpha * (targets[0] - self._wl)
+        wr = self._wr + alpha * (targets[1] - self._wr)
+        self._wl, self._wr = wl, wr
+        self.wheel[0], self.wheel[1] = wl, wr
+        self.travel[0] += wl * dt
+        self.travel[1] += wr * dt
         # Slip noise: a slowly varying fraction of the wheel speed (first-order filtered white noise).
-        self._noise += (dt / 0.1) * (self.rng.standard_normal(2) * p.slip_noise * 3.0 - self._noise)
-        ground = self.wheel * (1.0 + self._noise)
+        if self._ni >= len(self._draws):
+            self._draws = self.rng.standard_normal((4096, 2)) * (p.slip_noise * 3.0)
+            self._ni = 0
+        na, nb = self._draws[self._ni]
+        self._ni += 1
+        k = dt / 0.1
+        self._na += k * (na - self._na)
+        self._nb += k * (nb - self._nb)
+        gl, gr = wl * (1.0 + self._na), wr * (1.0 + self._nb)
         if self.ackermann:
-            v = float(ground[0])
+            v = gl
             w = v * math.tan(math.radians(self.steer_deg)) / d.wheel_base_m
         else:
-            v = float(ground.mean())
-            w = float(ground[1] - ground[0]) / d.track_m
+            v = 0.5 * (gl + gr)
+            w = (gr - gl) / d.track_m
         lat = abs(v * w)
         self.max_lat_acc = max(self.max_lat_acc, min(lat, p.grip_m_s2))
         self.sliding = lat > p.grip_m_s2

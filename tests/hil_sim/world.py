@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
+import cv2
 import numpy as np
 
 from firmware.config import Config
@@ -29,6 +30,9 @@ class World:
                  plant: PlantParams = PlantParams(), latency_frames: float = LATENCY_FRAMES,
                  max_time_s: float | None = None) -> None:
         self.course, self.cfg, self.faults = course, cfg, faults
+        # One OpenCV thread: the simulator shares the machine with the vehicle program and the MCU;
+        # on 2 busy cores OpenCV's worker threads cost more than they give (measured: 9.9 vs 4.5 ms/frame).
+        cv2.setNumThreads(1)
         self.t_us = 0
         self.vehicle = Vehicle(cfg.drive, course.start, plant, seed)
         self.recorder = Recorder(course)
@@ -85,6 +89,8 @@ class World:
         v = self.vehicle
         img = self.renderer.render(v.x, v.y, v.heading, exposure=self.faults.light_at(t),
                                    black=self.faults.black_at(t))
+        if len(self.pending) >= len(self.buffers) - 1:
+            self.pending.popleft()       # nobody took it: the capture queue drops the oldest frame
         idx = self._next_buf
         self._next_buf = (idx + 1) % len(self.buffers)
         np.copyto(self.buffers[idx], img)
