@@ -55,12 +55,13 @@ $(B)/host/build_id.txt $(B)/host-asan/build_id.txt: $(HOST_SRC) $(HDRS) Makefile
 	@mkdir -p $(@D)
 	@echo $(HOST_ID) > $@
 
-$(B)/lib/libmc_core.so: $(CORE) board/testlib.c $(HDRS) Makefile
+# The test library reports the host build id (HOST_ID), so it depends on what HOST_ID hashes.
+$(B)/lib/libmc_core.so: $(CORE) board/testlib.c $(HOST_SRC) $(HDRS) Makefile
 	@mkdir -p $(@D)
 	$(CC) $(WARN) -Wno-missing-prototypes -O1 -g -fPIC -shared -DBUILD_ID=0x$(HOST_ID)u -o $@ $(CORE) board/testlib.c -lm
 
 # The same library under ASan/UBSan; load it with LD_PRELOAD=$$(gcc -print-file-name=libasan.so).
-$(B)/lib-asan/libmc_core.so: $(CORE) board/testlib.c $(HDRS) Makefile
+$(B)/lib-asan/libmc_core.so: $(CORE) board/testlib.c $(HOST_SRC) $(HDRS) Makefile
 	@mkdir -p $(@D)
 	$(CC) $(WARN) -Wno-missing-prototypes $(ASAN_FLAGS) -fPIC -shared -DBUILD_ID=0x$(HOST_ID)u -o $@ $(CORE) board/testlib.c -lm
 
