@@ -1,0 +1,109 @@
+"""VehiclePort over the real loop (firmware/loop.py `VehicleLoop`), for the link thread.
+
+The tick is the single writer of everything read here; each attribute read is atomic under the GIL,
+so a snapshot is built in the link thread without a lock and without the tick doing anything extra
+(no per-tick snapshot object). Fields read a few microseconds apart may belong to neighbouring
+ticks; for telemetry at 10 Hz that is harmless. Requests go through the state machine's own
+thread-safe request methods (single attribute stores consumed by the next tick).
+"""
+from __future__ import annotations
+
+import logging
+from typing import Any, Mapping
+
+from firmware import vehicle_state as VS
+from firmware.config import Config
+
+from .port import VehicleSnapshot
+
+log = logging.getLogger("firmware.gcs")
+
+LOOP_MODES = {"FOLLOW_LINE": "follow", "HOLD": "hold"}   # MANUAL: the loop has no manual mode yet
+RATIO_MIN_FRAMES = 10                                     # line-found ratio over at least this many
+
+
+class LoopPort:
+    """Implements VehiclePort for a started VehicleLoop."""
+
+    def __init__(self, loop: Any) -> None:
+        self.loop = loop
+        self._f0 = self._g0 = 0
+        self._ratio = 0.0
+        self.manual = (0.0, 0.0, 0)                 # last MANUAL_CONTROL, for a future manual mode
+        self.pending_cfg: Config | None = None      # validated tuning the loop has not adopted yet
+        self.pending_changes: dict[str, Any] = {}
+
+    def snapshot(self) -> VehicleSnapshot:
+        lp = self.loop
+        sm = lp.sm
+        link = lp.link
+        tel = link.telemetry if link is not None else None
+        frames, found = lp.frames, lp.found_frames
+        if frames - self._f0 >= RATIO_MIN_FRAMES:
+            self._ratio = (found - self._g0) / (frames - self._f0)
+            self._f0, self._g0 = frames, found
+        causes = sm.causes
+        sched = lp.scheduler
+        ctl = lp.controller
+        return VehicleSnapshot(
+            state=VS.STATE_NAMES[sm.state], armed=sm.state in VS.ARMED_STATES,
+            mode="HOLD" if sm.mode == VS.MODE_HOLD else "FOLLOW_LINE",
+            battery_mv=tel.battery_mv if tel is not None else 0,
+            line_angle_deg=float(getattr(ctl, "angle_deg", 0.0)),
+            steering_deg=float(getattr(ctl, "steering_deg", 0.0)),
+            curvature=lp.curv_per_km / 1000.0, speed_m_s=lp.speed_mm_s / 1000.0,
+            line_found_ratio=self._ratio,
+            loop_jitter_us=sched.jitter.percentile_ns(99) / 1000.0 if sched is not None else 0.0,
+            camera_ok=not causes & VS.CAUSE_CAMERA, link_ok=not causes & VS.CAUSE_LINK,
+            mcu_ok=not causes & (VS.CAUSE_MCU | VS.CAUSE_VERSION) and not (tel and tel.faults),
+            faults=tuple(name for bit, name in VS.CAUSE_NAMES.items() if causes & bit),
+            mcu_state=tel.state if tel is not None else 0, mcu_faults=tel.faults if tel is not None else 0,
+            mcu_crc_errors=tel.crc_errors if tel is not None else 0,
+            mcu_length_errors=tel.length_errors if tel is not None else 0,
+            mcu_unknown_types=tel.unknown_types if tel is not None else 0,
+            mcu_stale_seq=tel.stale_seq if tel is not None else 0,
+            mcu_watchdog_trips=tel.watchdog_trips if tel is not None else 0)
+
+    def _why_not(self) -> str:
+        sm = self.loop.sm
+        name = VS.STATE_NAMES[sm.state]
+        if sm.state == VS.FAULT:
+            return "FAULT: " + ", ".join(n for b, n in VS.CAUSE_NAMES.items() if sm.causes & b)
+        return f"state {name}, arming needs READY"
+
+    def request_arm(self) -> tuple[bool, str]:
+        state = self.loop.sm.state
+        if state == VS.READY:
+            self.loop.request_arm()
+            return True, ""
+        if state == VS.ARMING or state in VS.ARMED_STATES:
+            return True, ""                          # already arming or armed: nothing to do
+        return False, self._why_not()
+
+    def request_disarm(self) -> tuple[bool, str]:
+        self.loop.request_disarm()
+        return True, ""
+
+    def request_mode(self, mode: str) -> tuple[bool, str]:
+        name = LOOP_MODES.get(mode)
+        if name is None:
+            return False, f"no {mode} mode in this vehicle program"
+        self.loop.request_mode(name)
+        return True, ""
+
+    def manual_input(self, speed: float, steer: float, t_ns: int) -> None:
+        self.manual = (speed, steer, t_ns)
+
+    def apply_params(self, changes: Mapping[str, Any], cfg: Config) -> None:
+        # The loop builds its controller from the config at start and has no reconfigure hook
+        # yet; the validated config waits here (and is already saved for the next start).
+        self.pending_cfg = cfg
+        self.pending_changes.update(changes)
+        log.warning("gcs: %s saved; the running loop takes it at the next start",
+                    ", ".join(f"{k} = {v}" for k, v in changes.items()))
+
+    def gcs_failsafe(self, action: str) -> None:
+        if action == "stop":
+            self.loop.request_disarm()
+        else:
+            self.loop.request_mode("hold")

@@ -1,0 +1,106 @@
+"""The link on the real loop: VehicleLoop (replay camera, host build of the MCU on a pty) in this
+process, GcsLink over LoopPort, a pymavlink ground station on loopback UDP. Nothing is a double."""
+from __future__ import annotations
+
+import gc
+import threading
+
+import pytest
+
+from firmware.config import load_config
+from firmware.gcs import GcsLink
+from firmware.gcs.loop_port import LoopPort
+from firmware.gcs.port import MODE_NUMBERS, STATE_NUMBERS
+from firmware.loop import VehicleLoop
+from tests.hil_sim.mcu_runner import HostMcu, build
+from tests.test_gcs_support import Gcs, mav
+from tests.test_loop_run import make_frames, write_config
+
+pytestmark = pytest.mark.timeout(120)
+ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _mcu_binary():
+    build("host")
+
+
+@pytest.fixture
+def vehicle(tmp_path):
+    frames = make_frames(tmp_path / "f", "L" * 12)
+    with HostMcu(tmp_path / "mcu", plant=False) as mcu:
+        main = write_config(tmp_path / "vehicle.toml", frames, mcu.link_path,
+                            loop={"auto_arm": False, "rate_hz": 100.0, "status_period_s": 5.0})
+        overlay = tmp_path / "overlay.toml"
+        overlay.write_text('[gcs]\nenabled = true\nurl = "udpin:127.0.0.1:0"\n')
+        cfg = load_config(main, overlay)
+        loop = VehicleLoop(cfg)
+        loop.start()
+        runner = threading.Thread(target=loop.run, name="loop", daemon=True)
+        runner.start()
+        link = GcsLink(cfg, LoopPort(loop), overlay=overlay).start()
+        gcs = Gcs(link)
+        try:
+            yield loop, link, gcs, overlay
+        finally:
+            gcs.close()
+            link.stop()
+            loop.request_stop()
+            runner.join(10)
+            loop.shutdown("test end")
+            # the loop froze and disabled the GC at READY: give this test process its GC back
+            if loop._on_gc in gc.callbacks:
+                gc.callbacks.remove(loop._on_gc)
+            gc.unfreeze()
+            gc.enable()
+    assert link.stats()["internal_errors"] == 0
+
+
+def hb_state(gcs: Gcs, state: str, armed: bool, timeout: float = 20.0):
+    want = STATE_NUMBERS[state]
+    return gcs.recv("HEARTBEAT", lambda m: m.custom_mode == want and bool(m.base_mode & ARMED) == armed,
+                    timeout)
+
+
+def test_ground_station_arms_holds_follows_and_disarms_the_real_loop(vehicle):
+    loop, link, gcs, overlay = vehicle
+    assert gcs.connect() is not None
+    assert hb_state(gcs, "READY", False) is not None, gcs.texts
+    assert gcs.text(lambda t: "READY" in t) is not None
+    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM).result == mav.MAV_RESULT_ACCEPTED
+    assert hb_state(gcs, "FOLLOWING", True) is not None, gcs.texts
+    assert gcs.text(lambda t: t == "state READY -> ARMING") is not None
+    # the MCU itself is armed and the loop commands a speed
+    assert gcs.recv("NAMED_VALUE_INT", lambda m: m.name == "MCU_STATE" and m.value == 1, 5) is not None
+    assert gcs.recv("NAMED_VALUE_FLOAT", lambda m: m.name == "SPEED" and m.value > 0.1, 5) is not None
+    assert gcs.recv("NAMED_VALUE_FLOAT", lambda m: m.name == "LINE_FOUND" and m.value > 0.9, 5)
+    st = gcs.recv("SYS_STATUS", timeout=3)
+    assert st.onboard_control_sensors_health & 0x80 and st.onboard_control_sensors_health & 0x8000
+
+    gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["HOLD"])
+    assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+    assert hb_state(gcs, "STOPPED", True, 10) is not None, gcs.texts
+    assert gcs.recv("NAMED_VALUE_FLOAT", lambda m: m.name == "SPEED" and m.value == 0.0, 5) is not None
+
+    gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["FOLLOW_LINE"])
+    assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+    assert hb_state(gcs, "FOLLOWING", True, 10) is not None, gcs.texts
+
+    gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["MANUAL"])   # the loop has none yet
+    assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_DENIED
+
+    gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM).result == mav.MAV_RESULT_ACCEPTED
+    assert hb_state(gcs, "READY", False, 10) is not None, gcs.texts
+    assert gcs.recv("NAMED_VALUE_INT", lambda m: m.name == "MCU_STATE" and m.value == 0, 5) is not None
+
+
+def test_param_set_on_the_real_loop_is_saved_for_the_next_start(vehicle):
+    loop, link, gcs, overlay = vehicle
+    assert gcs.connect() is not None
+    gcs.m.mav.param_set_send(1, 1, b"LOOP_SPEED", 0.35, mav.MAV_PARAM_TYPE_REAL32)
+    pv = gcs.param("LOOP_SPEED")
+    assert pv is not None and abs(pv.param_value - 0.35) < 1e-6
+    assert link.port.pending_changes == {"loop.speed_m_s": 0.35}
+    assert "speed_m_s = 0.35" in overlay.read_text()
