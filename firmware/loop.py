@@ -8,7 +8,8 @@ that the log task formats, the cyclic GC is frozen and off (collected at the sta
 point if it must be). `--alloc-check WARMUP` proves it with tracemalloc. See docs/loop.md.
 
 Test options: `--max-ticks N` ends the run after N ticks; `--alloc-check WARMUP` runs WARMUP ticks,
-then traces allocations over the rest and prints one JSON line `{"alloc": {...}}` on stdout.
+then traces allocations over the rest and prints one JSON line `{"alloc": {...}}` on stdout;
+`--stats-json` prints the steady-state figures `{"stats": {...}}` at the end (bench/loop.py).
 """
 from __future__ import annotations
 
@@ -129,6 +130,8 @@ class VehicleLoop:
         self.gc_collections = 0
         self.gc_safe_points = 0
         self.warm = False                       # steady state reached: stats reset, GC frozen
+        self.settled_ns = 0
+        self.settled_ticks = 0
 
     # ---- start-up (allocates freely) ---------------------------------------------------------
 
@@ -197,6 +200,28 @@ class VehicleLoop:
         if self._on_gc not in gc.callbacks:
             gc.callbacks.append(self._on_gc)
         self.warm = True
+        self.settled_ns = _mono()
+        self.settled_ticks = self.scheduler.ticks
+
+    def stats(self) -> dict:
+        """Steady-state figures since the first READY (bench and tests; allocates)."""
+        s = self.scheduler
+        dt = (_mono() - self.settled_ns) / 1e9 if self.warm else 0.0
+        ticks = s.ticks - self.settled_ticks
+
+        def us(h: Histogram, q: float) -> float:
+            return h.percentile_ns(q) / 1000.0
+
+        return {"state": VS.STATE_NAMES[self.sm.state], "pacing": s.pacing, "ticks": ticks,
+                "seconds": dt, "loop_hz": ticks / dt if dt > 0 else 0.0,
+                "jitter_p50_us": us(s.jitter, 50), "jitter_p99_us": us(s.jitter, 99),
+                "jitter_max_us": s.jitter.max_ns / 1000.0,
+                "tick_cpu_p50_us": us(s.tick_cpu, 50), "tick_wall_p99_us": us(s.tick_wall, 99),
+                "frame_to_wire_p50_us": us(self.f2w, 50), "frame_to_wire_p99_us": us(self.f2w, 99),
+                "frame_to_wire_max_us": self.f2w.max_ns / 1000.0, "missed": s.missed,
+                "overruns": {t.name: t.overruns for t in (s.control,) + s.tasks},
+                "frames": self.frames, "found_frames": self.found_frames,
+                "gc_collections": self.gc_collections}
 
     def _on_gc(self, phase: str, info: dict) -> None:
         if phase == "start":
@@ -582,6 +607,9 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--alloc-check", type=int, default=-1, metavar="WARMUP",
                     help="test option: after WARMUP ticks trace allocations (tracemalloc) over the "
                          "rest of the run; print one JSON line {\"alloc\": ...} on stdout")
+    ap.add_argument("--stats-json", action="store_true",
+                    help="test option: at the end print one JSON line {\"stats\": ...} on stdout "
+                         "(steady-state rate, jitter, tick CPU, frame-to-wire)")
     ap.add_argument("--quiet", action="store_true", help="log warnings and errors only")
     return ap.parse_args(argv)
 
@@ -618,6 +646,8 @@ def main(argv: list[str] | None = None, command: str = "run") -> int:
             ran = loop.run(args.max_ticks)
             if args.max_ticks and ran >= args.max_ticks:
                 reason = "max ticks"
+            if args.stats_json:
+                print(json.dumps({"stats": loop.stats()}), flush=True)
     except SimBridgeError as exc:
         log.error("sim: %s", exc)
         reason, rc = "simulator gone", 1

@@ -365,3 +365,17 @@ def test_unknown_controller_is_named(tmp_path):
     cfg.write_text('[loop]\ncontroller = "nope"\n')
     line = _one_line_failure(tmp_path, cfg, 2)
     assert "[loop] controller" in line and "'nope'" in line
+
+
+def test_camera_pacing_ticks_on_frame_arrival(tmp_path, mcu):
+    frames = make_frames(tmp_path / "f", "L" * 10)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path,
+                       loop={"pacing": "camera", "rate_hz": 0.0})          # rate = camera fps
+    lp = LoopProc(cfg, "--max-ticks", "90", "--stats-json")
+    assert lp.finish() == 0, lp.log()
+    assert "camera pacing at 30 Hz" in lp.log()
+    assert "ARMING -> FOLLOWING" in lp.log()
+    import json
+    stats = json.loads(lp.proc.stdout.read().strip().splitlines()[-1])["stats"]
+    assert stats["pacing"] == "camera"
+    assert stats["frames"] >= 0.8 * 90                     # (nearly) every tick had a new frame
