@@ -146,3 +146,37 @@ def test_timing_makes_transfers_take_wire_time(tmp_path: Path) -> None:
     # lower bound only, which a slow machine cannot break.
     wire = 8 * ((2 + 5 + 257 + 1 + 3) + (2 + 5 + 2 + 3 + 256))
     assert elapsed >= wire * 10 / 115200
+
+
+def test_app_mode_chatters_answers_hello_and_jumps(tmp_path: Path) -> None:
+    from firmware import protocol as p
+
+    with BootSim(tmp_path, "--app-mode") as sim:
+        ser = serial.Serial(str(sim.link), 115200, timeout=0.5)
+        ser.reset_input_buffer()
+        ser.write(b"\x00" + p.frame_bytes(p.HELLO_REQUEST, 0))
+        frames = []
+        dec = p.Decoder()
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not ({p.HELLO, p.TELEMETRY} <= {f[0] for f in frames}):
+            frames += [(f.type, bytes(f.payload)) for f in dec.feed(ser.read(64))]
+        hello = p.Hello().decode(next(pl for t, pl in frames if t == p.HELLO))
+        assert hello.board == 1
+        assert p.Telemetry().decode(next(pl for t, pl in frames if t == p.TELEMETRY)).state == 0
+        ser.write(b"\x7f")                       # the application ignores the ROM's sync
+        ser.write(b"\x00" + p.frame_bytes(p.ENTER_BOOTLOADER, 1, p.bootloader_payload(0x12345678)))
+        time.sleep(0.1)                          # wrong magic: still the application, chattering
+        ser.reset_input_buffer()
+        assert any(f.type == p.TELEMETRY for f in p.Decoder().feed(ser.read(200)))
+        ser.write(b"\x00" + p.frame_bytes(p.ENTER_BOOTLOADER, 2, p.bootloader_payload()))
+        time.sleep(0.1)
+        ser.reset_input_buffer()
+        ser.timeout = 0.2
+        assert ser.read(1) == b""                # the ROM is silent until asked
+        ser.timeout = 1
+        ser.write(b"\x7f")
+        assert ser.read(1) == ACK                # the ROM, silent until asked
+        ser.close()
+        log = sim.log.read_text()
+        sim.stop()
+    assert log.count("jumping to the ROM") == 1

@@ -3,6 +3,7 @@ verify, GO, dry run, via-app entry, erase variants, chip id, read-back."""
 from __future__ import annotations
 
 import random
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -189,3 +190,34 @@ def test_read_back(tmp_path: Path) -> None:
                       "--length", str(len(image))))
         sim.stop()
     assert (tmp_path / "rb.bin").read_bytes() == image
+
+
+def test_last_sector(tmp_path: Path) -> None:
+    image = _random(256, 8)
+    fw = tmp_path / "top.bin"
+    fw.write_bytes(image)
+    with BootSim(tmp_path) as sim:
+        out = _ok(run_flash("--port", str(sim.link), *PTY, "--base", "0x080FFF00", "--verify", str(fw)))
+        flash = sim.stop()
+    assert "erase: sector 11 " in out
+    assert flash[-256:] == image and flash[:-256] == b"\xff" * (FLASH_SIZE - 256)
+
+
+REAL_BUILD = Path(__file__).resolve().parents[1] / "mcu" / "build" / "stm32f405"
+
+
+@pytest.mark.parametrize("name", ["motor_ctrl.elf", "motor_ctrl.hex"])
+def test_real_motor_ctrl_image(tmp_path: Path, name: str) -> None:
+    """The motor program as the mcu build makes it, when it has been built."""
+    if not (REAL_BUILD / name).exists():
+        pytest.skip("mcu/build/stm32f405/%s not built" % name)
+    fw = tmp_path / name
+    fw.write_bytes((REAL_BUILD / name).read_bytes())  # a copy: a rebuild may be under way
+    ref = tmp_path / "ref.bin"
+    flags = ["-I", "ihex"] if name.endswith(".hex") else []
+    subprocess.run(["arm-none-eabi-objcopy", *flags, "-O", "binary", str(fw), str(ref)], check=True)
+    reference = ref.read_bytes()
+    with BootSim(tmp_path) as sim:
+        _ok(run_flash("--port", str(sim.link), *PTY, "--go", str(fw)))
+        flash = sim.flash()
+    assert flash[:len(reference)] == reference

@@ -21,6 +21,9 @@ class BootLink:
     def __init__(self, fd: int, byte_time: float = 0.0, drop_at: set[int] | None = None,
                  stall_after: int | None = None) -> None:
         self._fd = fd
+        # Non-blocking: the application's telemetry must be droppable when nobody reads the pty
+        # (a UART nobody listens to), while ROM replies wait for room.
+        os.set_blocking(fd, False)
         self._byte_time = byte_time
         self._drop_at = set(drop_at or ())
         self._stall_after = stall_after
@@ -34,11 +37,17 @@ class BootLink:
         self.stalled = False
 
     # -- receiving -------------------------------------------------------------------------
-    def _fill(self) -> None:
-        """Block until at least one more byte (after faults) is buffered."""
+    def _fill(self, timeout: float | None = None) -> bool:
+        """Wait until at least one more byte (after faults) is buffered; False on timeout."""
+        deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            select.select([self._fd], [], [])
-            data = os.read(self._fd, 4096)
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not select.select([self._fd], [], [], wait)[0]:
+                return False
+            try:
+                data = os.read(self._fd, 4096)
+            except BlockingIOError:
+                continue
             if not data:
                 continue
             kept = self._apply_faults(data)
@@ -48,7 +57,7 @@ class BootLink:
             self._rx_clock = max(self._rx_clock, now) + len(data) * self._byte_time
             self._chunks.append([kept, self._rx_clock])
             self._buffered += len(kept)
-            return
+            return True
 
     def _apply_faults(self, data: bytes) -> bytes:
         start = self.rx_count
@@ -85,12 +94,11 @@ class BootLink:
     def read_byte(self) -> int:
         return self.read(1)[0]
 
-    def read_some(self) -> bytes:
-        """Whatever the host has sent (at least one byte)."""
+    def read_some(self, timeout: float | None = None) -> bytes:
+        """Whatever the host has sent (at least one byte), or b"" after `timeout` seconds."""
         if not self._buffered or self.stalled:
-            self._fill()
-            while self.stalled:
-                self._fill()
+            if not self._fill(timeout) or self.stalled:
+                return b""
         return self.read(self._buffered)
 
     # -- sending ---------------------------------------------------------------------------
@@ -104,9 +112,22 @@ class BootLink:
         self._wait_until(self._tx_clock)
         view = memoryview(data)
         while view:
-            n = os.write(self._fd, view)
+            try:
+                n = os.write(self._fd, view)
+            except BlockingIOError:
+                select.select([], [self._fd], [])
+                continue
             view = view[n:]
         self.tx_count += len(data)
+
+    def write_lossy(self, data: bytes) -> None:
+        """Send what fits now and drop the rest (unsolicited traffic nobody may be reading)."""
+        if self.stalled:
+            return
+        try:
+            self.tx_count += os.write(self._fd, data)
+        except BlockingIOError:
+            pass
 
     def _wait_until(self, when: float) -> None:
         if self._byte_time:
