@@ -88,6 +88,7 @@ def build(target: str = "host") -> Path:
 
 def build_id(board: str = "host") -> int:
     """The build id the Makefile compiled into `board`'s image (from build/<board>/build_id.txt)."""
+    build(board)                           # makes sure the file exists and is current
     return int((BUILD_DIR / board / "build_id.txt").read_text().strip(), 16)
 
 
