@@ -139,6 +139,7 @@ def test_explicit_param_file_is_used(tmp_path):
     ok, why, changes = store.set(store.index_of("DRV_DECEL"), 4.5)
     assert ok and changes == {"drive.decel_m_s2": 4.5}
     assert load_config(main, pf).drive.decel_m_s2 == 4.5
+    assert ParamStore(load_config(main, overlay), None).param_file == overlay   # the overlay by default
     with pytest.raises(GcsError, match="param_file"):
         ParamStore(load_config(main, overlay), pf)       # started from two files, saving to a third
 

@@ -91,12 +91,15 @@ class ParamStore:
 
     def __init__(self, cfg: Config, param_file: str | Path | None) -> None:
         self.cfg = cfg
+        if not param_file and len(cfg.sources) == 3:
+            param_file = cfg.sources[2]      # load_config(path, overlay): the last one is the overlay
         self.param_file = Path(param_file) if param_file else None
         extras = [s for s in cfg.sources[1:]
                   if self.param_file is None or Path(s).resolve() != self.param_file.resolve()]
         if len(extras) > 1:
             raise GcsError(f"[gcs] param_file {str(self.param_file)!r}: the vehicle was started with "
-                           f"{extras[0]!r} and overlay {extras[1]!r}; param_file must be the overlay")
+                           f"{extras[0]!r} and overlay {extras[1]!r}; param_file must be the overlay "
+                           f"(or empty)")
         self.base = extras[0] if extras else None
         self.text = ""
         if self.param_file is not None and self.param_file.exists():
