@@ -182,6 +182,7 @@ PROXY_WAIT_S = 3.0              # how long the proxy waits for bytes the compute
 LOOP_ATTACH_S = 60.0
 LOOP_TICK_S = 20.0              # one tick of the vehicle program may take this long (wall) before we give up            # the vehicle program's start-up (imports OpenCV, numpy) on a busy machine
 MCU_ARMED = 1
+MCU_STOPPING = 2
 
 
 class LinkProxy:
@@ -524,7 +525,9 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
     try:
         build("host")
     except RuntimeError as exc:
-        raise UsageError(f"--mcu host: cannot build the MCU host program: {str(exc).splitlines()[0]}") from None
+        lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+        raise UsageError(f"--mcu host: cannot build the MCU host program: {lines[0]} "
+                         f"{lines[-1] if len(lines) > 1 else ''}".rstrip()) from None
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="ains-hil-")
@@ -543,6 +546,7 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
         battery = world.vehicle.plant.battery_mv
         out = mcu.step(0, 0, 0, battery, 0)
         state, faults_seen = out.state, out.faults
+        stop_us = None                   # when the MCU first went STOPPING (its watchdog, or a DISARM)
         reason = None
         while reason is None:
             world.step(out.out_a, out.out_b)
@@ -552,6 +556,8 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
             proxy.pump_to_mcu(t, tx)
             enc_a, enc_b = world.vehicle.encoders()
             out = mcu.step(t, enc_a, enc_b, battery, 0 if blocked else proxy.to_mcu)
+            if out.state != state and out.state == MCU_STOPPING and stop_us is None:
+                stop_us = t
             state = out.state
             faults_seen |= out.faults
             proxy.pump_from_mcu(t)
@@ -564,6 +570,9 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
         extra = {"mode": mode, "controller": controller, "speed_m_s": cfg.loop.speed_m_s,
                  "mcu": "host-lockstep", "mcu_faults": int(out.faults), "mcu_faults_seen": int(faults_seen),
                  "mcu_state": int(out.state), "link_bytes_to_mcu": proxy.to_mcu,
+                 "mcu_stopping_after_fault_s": (round(stop_us * 1e-6 - world.first_fault_s, 4)
+                                                if stop_us is not None and world.first_fault_s is not None
+                                                else None),
                  "link_bytes_dropped": proxy.dropped, "link_bytes_corrupted": proxy.corrupted,
                  **computer.stats()}
         return world.report(extra), world

@@ -92,7 +92,7 @@ def parse_faults(spec: str | None) -> Faults:
             kind = m["kind"]
             if kind not in lists:
                 hint = f" ({kind} takes =RATE)" if kind in rates else ""
-                raise FaultSpecError(f"--faults: {item!r}: unknown timed fault {kind!r}{hint} "
+                raise FaultSpecError(f"--faults: {item!r}: unknown fault {kind!r}{hint} "
                                      f"(expected {', '.join(KINDS)})")
             t = _number(m["t"], item, "time", 0.0, 1e6)
             d = _number(m["d"], item, "duration", 0.0, 1e6) if m["d"] else math.inf

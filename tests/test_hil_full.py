@@ -1,0 +1,57 @@
+"""The full HIL run: the vehicle program in its own process (sim camera + clock over the sim bridge)
+and the MCU host build in lockstep, through the link proxy."""
+import pytest
+
+from firmware.config import load_config
+from tests.hil_sim.cli import run_once
+from tests.hil_sim.course import load_course
+from tests.hil_sim.faults import parse_faults
+from tests.hil_sim.mcu_runner import build
+
+CFG = load_config()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def host_build():
+    build("host")
+
+
+def run(tmp_path, spec="", controller="ains", speed=1.0, vehicle="process", course="small.json"):
+    return run_once(load_course(course), CFG, controller, speed, parse_faults(spec), vehicle=vehicle,
+                    workdir=tmp_path)[0]
+
+
+def test_process_run_completes_the_small_course(tmp_path):
+    rep = run(tmp_path)
+    assert rep["mode"] == "process" and rep["mcu"] == "host-lockstep"
+    assert rep["completed"], rep
+    assert rep["mcu_faults"] == 0 and rep["line_lost_events"] == 0
+    assert rep["rms_cte_m"] < 0.010
+    assert rep["loop_ticks"] > 300
+    assert rep["link_bytes_to_mcu"] > 12 * 300       # a SETPOINT (12 bytes) per tick at least
+
+
+def test_link_cut_mcu_watchdog_stops_the_vehicle(tmp_path):
+    speed = 0.5
+    rep = run(tmp_path, "link_cut@3.0", speed=speed)
+    assert not rep["completed"]
+    assert rep["mcu_faults"] & 0x0001, rep          # COMMAND_TIMEOUT latched
+    timeout = CFG.drive.command_timeout_ms / 1000
+    # the watchdog trips 250 ms after the last setpoint that got through, which went out up to one
+    # frame period before the cut
+    period = 1.0 / CFG.camera.fps
+    assert timeout - period - 0.01 <= rep["mcu_stopping_after_fault_s"] <= 0.3
+    # ...then failsafe deceleration from `speed`, plus the motor's lag
+    assert rep["rest_after_fault_s"] <= 0.3 + speed / CFG.drive.failsafe_decel_m_s2 + 0.1
+
+
+def test_camera_freeze_the_loop_stops_the_vehicle(tmp_path):
+    rep = run(tmp_path, "freeze@3.0")
+    assert not rep["completed"] and rep["end_reason"] == "stopped"
+    assert rep["rest_after_fault_s"] < 0.1 + 0.1 + 1.0 / CFG.drive.decel_m_s2 + 0.2
+
+
+def test_ir_baseline_through_the_real_mcu(tmp_path):
+    rep = run(tmp_path, controller="ir", vehicle="inproc")
+    assert rep["mode"] == "inproc" and rep["completed"], rep
+    assert rep["mcu_faults"] == 0
