@@ -16,15 +16,15 @@ CC        ?= gcc
 CLANG     ?= clang
 CROSS     ?= arm-none-eabi-
 WARN      := -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes -Wmissing-prototypes -std=c11
-CORE      := motor_ctrl.c protocol.c control.c params.c
-HDRS      := motor_ctrl.h protocol.h control.h params.h hal.h
+CORE      := motor_ctrl.c protocol.c control.c params.c can_map.c
+HDRS      := motor_ctrl.h protocol.h control.h params.h hal.h can_map.h board/host_slcan.h
 B         := build
 
 id_of = $(shell (echo $(2); cat $(1)) | sha256sum | cut -c1-8)
 
-HOST_SRC  := $(CORE) board/host.c
+HOST_SRC  := $(CORE) board/host.c board/host_slcan.c
 HOST_ID   := $(call id_of,$(HOST_SRC) $(HDRS) Makefile,host)
-STM_SRC   := $(CORE) board/stm32f405.c board/stm32f405_startup.c
+STM_SRC   := $(CORE) board/stm32f405.c board/stm32f405_startup.c board/stm32f405_can.c
 STM_ID    := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile,stm32f405)
 
 .PHONY: all host host-asan stm32f405 netduinoplus2 lib lib-asan tools fuzz clean check-cross

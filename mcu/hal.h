@@ -16,9 +16,10 @@
 void hal_init(void);                                          /* clocks, pins, peripherals; outputs off */
 size_t hal_uart_read(uint8_t *buf, size_t cap);               /* link bytes received so far (non-blocking) */
 size_t hal_uart_write(const uint8_t *buf, size_t len);        /* queue link bytes; returns bytes accepted */
-bool hal_can_send(uint32_t id, const uint8_t *data, uint8_t len); /* queue one CAN frame (later issue) */
-bool hal_can_recv(uint32_t *id, uint8_t *data, uint8_t *len); /* pop one received CAN frame, if any */
+bool hal_can_send(uint32_t id, const uint8_t *data, uint8_t len); /* queue one standard CAN frame (len <= 8) */
+bool hal_can_recv(uint32_t *id, uint8_t *data, uint8_t *len); /* pop one received frame (data[8]; id | CAN_ID_EXT/RTR_FLAG) */
 bool hal_can_bus_off(void);                                   /* the CAN controller is bus-off */
+void hal_can_counters(uint8_t *tec, uint8_t *rec, uint16_t *bus_offs); /* error counters, bus-off entries */
 void hal_outputs_config(uint8_t drive_type);                  /* 0: 20 kHz H-bridge PWM, 1: 50 Hz servo+ESC */
 void hal_outputs_write(int16_t out_a, int16_t out_b);         /* duty in permille (signed) or pulse us; 0 = off */
 void hal_encoders_read(int32_t *enc_a, int32_t *enc_b);       /* cumulative encoder counts, left/right */

@@ -5,6 +5,7 @@
 #include <math.h>
 #include <string.h>
 
+#include "can_map.h"
 #include "control.h"
 #include "hal.h"
 #include "params.h"
@@ -51,6 +52,11 @@ typedef struct {
 
 static mc_t mc;
 
+/* CAN link (docs/protocol.md, "CAN mapping"): the node id, 0 = off. Set by the board before mc_init
+ * and kept across it. */
+static uint8_t can_node;
+static uint32_t can_hb_ms;
+
 /* The build id, as a named constant so tests can find it in an image (nm mc_build_id). */
 const uint32_t mc_build_id = (uint32_t)BUILD_ID;
 
@@ -62,6 +68,29 @@ static void send_frame(uint8_t type, uint16_t seq, const uint8_t *payload, size_
     uint8_t wire[PROTO_MAX_WIRE];
     size_t n = proto_build(wire, sizeof wire, type, seq, payload, len);
     if (n == 0u || hal_uart_write(wire, n) != n) {
+        mc.tx_dropped++;
+    }
+    if (can_node != 0u) {
+        can_frame_t fr[CAN_MAP_MAX_FRAMES];
+        size_t k = can_map_encode(can_node, type, seq, payload, len, fr);
+        for (size_t i = 0; i < k; i++) {
+            if (!hal_can_send(fr[i].id, fr[i].data, fr[i].len)) {
+                mc.tx_dropped++;
+                break;
+            }
+        }
+    }
+}
+
+static void send_heartbeat(void)
+{
+    uint8_t tec;
+    uint8_t rec;
+    uint16_t offs;
+    can_frame_t fr;
+    hal_can_counters(&tec, &rec, &offs);
+    can_map_heartbeat(can_node, mc.state, mc.faults, tec, rec, offs, &fr);
+    if (!hal_can_send(fr.id, fr.data, fr.len)) {
         mc.tx_dropped++;
     }
 }
@@ -315,6 +344,20 @@ void mc_poll(void)
     while ((n = hal_uart_read(buf, sizeof buf)) > 0u) {
         mc_rx(buf, n);
     }
+    if (can_node != 0u) {
+        uint32_t id;
+        uint8_t data[8];
+        uint8_t len;
+        proto_frame_t f;
+        while (hal_can_recv(&id, data, &len)) {
+            switch (can_map_decode(can_node, id, data, len, &f)) {
+            case CAN_RX_OK:      handle_frame(&f); break;
+            case CAN_RX_UNKNOWN: mc.unknown_types++; break;
+            case CAN_RX_LENGTH:  mc.length_errors++; break;
+            default:             break; /* another node's, extended or remote frame */
+            }
+        }
+    }
 }
 
 /* ---- control tick ------------------------------------------------------------------------- */
@@ -412,6 +455,10 @@ void mc_tick(void)
         mc.last_tel_ms = mc.now_ms;
         send_telemetry();
     }
+    if (can_node != 0u && (uint32_t)(mc.now_ms - can_hb_ms) >= CAN_HEARTBEAT_MS) {
+        can_hb_ms = mc.now_ms;
+        send_heartbeat();
+    }
 }
 
 /* ---- board entry points ------------------------------------------------------------------- */
@@ -427,6 +474,7 @@ void mc_init(uint8_t board, uint8_t drive_type)
     mc.state = ST_DISARMED;
     mc.now_ms = hal_millis();
     mc.last_tel_ms = mc.now_ms;
+    can_hb_ms = mc.now_ms;
     mc.battery_mv = hal_battery_mv();
     int32_t ea;
     int32_t eb;
@@ -440,6 +488,11 @@ void mc_init(uint8_t board, uint8_t drive_type)
         mc.iwdg_boot = true;
         raise_fault(FAULT_IWDG_RESET, true); /* boots in FAULT: ARM refused until CLEAR_FAULTS */
     }
+}
+
+void mc_can_enable(uint8_t node_id)
+{
+    can_node = node_id >= CAN_NODE_MIN && node_id <= CAN_NODE_MAX ? node_id : 0u;
 }
 
 void mc_fault_now(uint16_t fault_bit)

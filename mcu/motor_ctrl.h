@@ -36,6 +36,8 @@ void mc_poll(void);
 void mc_rx(const uint8_t *data, size_t len);
 /* One 1 kHz control tick at the board's current clock. */
 void mc_tick(void);
+/* Turn the CAN link on for node_id (1..15; 0 or out of range = off); call before mc_init. */
+void mc_can_enable(uint8_t node_id);
 /* Raise a fault from the board (e.g. PLANT_LOST): latch it, outputs zero at once, state FAULT. */
 void mc_fault_now(uint16_t fault_bit);
 /* Outputs to zero and state DISARMED (SIGTERM on the host board). */

@@ -31,6 +31,7 @@
 #include "../motor_ctrl.h"
 #include "../params.h"
 #include "../protocol.h"
+#include "host_slcan.h"
 
 #define PLANT_IN_LEN  32u
 #define PLANT_OUT_LEN 24u
@@ -67,6 +68,8 @@ static struct {
 } h;
 
 static volatile sig_atomic_t stop_requested;
+static volatile sig_atomic_t bus_off_requested;   /* SIGUSR1: simulate a CAN bus-off */
+#define SIM_BUS_OFF_MS 200u
 
 static void die(const char *what)
 {
@@ -77,7 +80,8 @@ static void die(const char *what)
 static void usage(void)
 {
     fprintf(stderr, "usage: motor_ctrl --uart pty:LINK|tcp:PORT --plant unix:PATH|tcp:PORT|none "
-                    "[--clock realtime|lockstep] [--drive differential|ackermann]\n");
+                    "[--clock realtime|lockstep] [--drive differential|ackermann] "
+                    "[--can-slcan pty:LINK [--can-node 1..15]]\n");
     exit(2);
 }
 
@@ -140,23 +144,7 @@ size_t hal_uart_write(const uint8_t *buf, size_t len)
     return len;
 }
 
-bool hal_can_send(uint32_t id, const uint8_t *data, uint8_t len)
-{
-    (void)id;
-    (void)data;
-    (void)len;
-    return false;
-}
-
-bool hal_can_recv(uint32_t *id, uint8_t *data, uint8_t *len)
-{
-    (void)id;
-    (void)data;
-    (void)len;
-    return false;
-}
-
-bool hal_can_bus_off(void) { return false; }
+/* hal_can_*: board/host_slcan.c (the slcan adapter on a pty; without --can-slcan nothing passes) */
 void hal_outputs_config(uint8_t drive_type) { (void)drive_type; }
 
 void hal_outputs_write(int16_t out_a, int16_t out_b)
@@ -397,6 +385,7 @@ static void shutdown_and_exit(int code)
     mc_shutdown();
     send_plant_out();
     tx_flush();
+    slcan_flush();
     exit(code);
 }
 
@@ -406,14 +395,25 @@ static void plant_lost(void)
     h.out_a = 0;
     h.out_b = 0;
     tx_flush();
+    slcan_flush();
     fprintf(stderr, "motor_ctrl: plant port closed\n");
     exit(0);
 }
 
 /* ---- main loops --------------------------------------------------------------------------- */
 
+static void can_service(void)
+{
+    if (bus_off_requested) {
+        bus_off_requested = 0;
+        slcan_bus_off(hal_millis(), SIM_BUS_OFF_MS);
+    }
+    slcan_service(hal_millis());
+}
+
 static void run_tick(void)
 {
+    can_service();
     mc_poll();
     mc_tick();
     send_plant_out();
@@ -450,21 +450,26 @@ static void run_lockstep(void)
             uart_accept();              /* TCP UART: take a waiting client (non-blocking) */
         }
         uart_pump();
+        slcan_pump();
+        /* link_rx_total counts what the computer wrote to the UART plus the slcan pty */
         uint64_t deadline = mono_ns() + (uint64_t)LOCKSTEP_RX_WAIT_MS * 1000000u;
-        while (h.rx_total < want_rx && mono_ns() < deadline && !stop_requested) {
-            struct pollfd pfd = {.fd = h.uart_fd >= 0 ? h.uart_fd : h.uart_listen_fd, .events = POLLIN};
-            (void)poll(&pfd, 1, 10);
+        while (h.rx_total + slcan_rx_total() < want_rx && mono_ns() < deadline && !stop_requested) {
+            struct pollfd pfd[2] = {{.fd = h.uart_fd >= 0 ? h.uart_fd : h.uart_listen_fd, .events = POLLIN},
+                                    {.fd = slcan_fd(), .events = POLLIN}};
+            (void)poll(pfd, 2, 10);
             if (h.uart_fd < 0 && h.uart_listen_fd >= 0) {
                 uart_accept();
             }
             uart_pump();
+            slcan_pump();
         }
-        if (h.rx_total < want_rx) {
+        if (h.rx_total + slcan_rx_total() < want_rx) {
             fprintf(stderr, "motor_ctrl: lockstep: %llu of %u link bytes after %d ms\n",
-                    (unsigned long long)h.rx_total, want_rx, LOCKSTEP_RX_WAIT_MS);
+                    (unsigned long long)(h.rx_total + slcan_rx_total()), want_rx, LOCKSTEP_RX_WAIT_MS);
         }
         while (next_tick_us <= target) {
             h.virt_us = next_tick_us;
+            can_service();
             mc_poll();
             mc_tick();
             next_tick_us += 1000u;
@@ -474,6 +479,7 @@ static void run_lockstep(void)
         }
         send_plant_out();
         tx_flush();
+        slcan_flush();
         if (stop_requested) {
             shutdown_and_exit(0);
         }
@@ -509,8 +515,9 @@ static void run_realtime(void)
         if (stop_requested) {
             shutdown_and_exit(0);
         }
-        struct pollfd pfd[3];
+        struct pollfd pfd[4];
         nfds_t n = 0;
+        int i_can = -1;
         int i_uart = -1;
         int i_listen = -1;
         int i_plant = -1;
@@ -526,6 +533,10 @@ static void run_realtime(void)
             i_plant = (int)n;
             pfd[n++] = (struct pollfd){.fd = h.plant_fd, .events = POLLIN};
         }
+        if (slcan_fd() >= 0) {
+            i_can = (int)n;
+            pfd[n++] = (struct pollfd){.fd = slcan_fd(), .events = (short)(POLLIN | (slcan_tx_pending() ? POLLOUT : 0))};
+        }
         uint64_t now = hal_micros();
         int timeout = next_tick_us > now ? (int)((next_tick_us - now + 999u) / 1000u) : 0;
         if (poll(pfd, n, timeout) < 0 && errno != EINTR) {
@@ -539,6 +550,12 @@ static void run_realtime(void)
         }
         if (i_listen >= 0 && (pfd[i_listen].revents & POLLIN)) {
             uart_accept();
+        }
+        if (i_can >= 0 && (pfd[i_can].revents & POLLIN)) {
+            slcan_pump();
+        }
+        if (i_can >= 0 && (pfd[i_can].revents & POLLOUT)) {
+            slcan_flush();
         }
         if (i_plant >= 0 && (pfd[i_plant].revents & (POLLIN | POLLHUP | POLLERR))) {
             plant_read_realtime();
@@ -556,6 +573,12 @@ static void run_realtime(void)
     }
 }
 
+static void on_sigusr1(int sig)
+{
+    (void)sig;
+    bus_off_requested = 1;
+}
+
 static void on_sigterm(int sig)
 {
     (void)sig;
@@ -568,6 +591,8 @@ int main(int argc, char **argv)
     const char *plant = NULL;
     const char *clock_s = "realtime";
     const char *drive_s = "differential";
+    const char *can = NULL;
+    long can_node = 1;
     for (int i = 1; i < argc; i++) {
         if (i + 1 >= argc) {
             usage();
@@ -581,8 +606,13 @@ int main(int argc, char **argv)
         } else if (strcmp(argv[i], "--drive") == 0) {
             drive_s = argv[++i];
         } else if (strcmp(argv[i], "--can-slcan") == 0) {
-            fprintf(stderr, "motor_ctrl: --can-slcan is not available in this build yet\n");
-            return 2;
+            can = argv[++i];
+        } else if (strcmp(argv[i], "--can-node") == 0) {
+            char *end;
+            can_node = strtol(argv[++i], &end, 10);
+            if (*end != '\0' || can_node < 1 || can_node > 15) {
+                usage();
+            }
         } else {
             usage();
         }
@@ -616,6 +646,11 @@ int main(int argc, char **argv)
     sa.sa_handler = on_sigterm; /* no SA_RESTART: a blocking read returns EINTR */
     sigaction(SIGTERM, &sa, NULL);
     sigaction(SIGINT, &sa, NULL);
+    struct sigaction su;
+    memset(&su, 0, sizeof su);
+    su.sa_handler = on_sigusr1;
+    su.sa_flags = SA_RESTART;
+    sigaction(SIGUSR1, &su, NULL);
     signal(SIGPIPE, SIG_IGN);
 
     h.uart_fd = -1;
@@ -633,6 +668,12 @@ int main(int argc, char **argv)
         printf("uart socket://127.0.0.1:%d\n", port);
     } else {
         usage();
+    }
+    if (can != NULL) {
+        if (strncmp(can, "pty:", 4) != 0) {
+            usage();
+        }
+        slcan_open_pty(can + 4);            /* prints "can <pty slave>" */
     }
 
     int plant_listen = -1;
@@ -668,8 +709,12 @@ int main(int argc, char **argv)
 
     h.t0_ns = mono_ns();
     hal_init();
+    if (can != NULL) {
+        mc_can_enable((uint8_t)can_node);
+    }
     mc_init(BOARD_HOST, drive);
     tx_flush();
+    slcan_flush();
     if (h.clock == MODE_LOCKSTEP) {
         run_lockstep();
     } else {

@@ -261,24 +261,7 @@ size_t hal_uart_write(const uint8_t *buf, size_t len)
     return len;
 }
 
-/* CAN (bxCAN1) is a later issue: the hooks exist so the core can call them. */
-bool hal_can_send(uint32_t id, const uint8_t *data, uint8_t len)
-{
-    (void)id;
-    (void)data;
-    (void)len;
-    return false;
-}
-
-bool hal_can_recv(uint32_t *id, uint8_t *data, uint8_t *len)
-{
-    (void)id;
-    (void)data;
-    (void)len;
-    return false;
-}
-
-bool hal_can_bus_off(void) { return false; }
+/* CAN (bxCAN1, PB8/PB9, 500 kbit/s): hal_can_* in stm32f405_can.c. */
 
 void hal_outputs_config(uint8_t drive_type)
 {
@@ -379,9 +362,20 @@ void hal_enter_bootloader(void)
 
 /* ---- main loop --------------------------------------------------------------------------- */
 
+#ifndef CAN_NODE_ID
+#define CAN_NODE_ID 1u   /* -DCAN_NODE_ID=n for another node on the bus (1..15) */
+#endif
+void stm32_can_init(uint32_t bitrate);
+void stm32_can_filter(uint8_t node);
+
 int main(void)
 {
     hal_init();
+#ifndef BOARD_QEMU
+    stm32_can_init(500000u);
+    stm32_can_filter(CAN_NODE_ID);
+    mc_can_enable(CAN_NODE_ID);
+#endif
     mc_init(BOARD_ID, DRIVE_DIFFERENTIAL);
     uint32_t done = ms_ticks;
     for (;;) {

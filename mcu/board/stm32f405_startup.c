@@ -31,6 +31,9 @@ void DebugMon_Handler(void) __attribute__((weak, alias("Default_Handler")));
 void PendSV_Handler(void) __attribute__((weak, alias("Default_Handler")));
 void SysTick_Handler(void) __attribute__((weak, alias("Default_Handler")));
 void USART1_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
+void CAN1_TX_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));  /* stm32f405_can.c */
+void CAN1_RX0_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
+void CAN1_SCE_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
 
 typedef void (*vector_t)(void);
 
@@ -48,6 +51,9 @@ __attribute__((section(".isr_vector"), used)) static const vector_t vectors[16u 
     [14] = PendSV_Handler,
     [15] = SysTick_Handler,
     [16u + IRQ_USART1] = USART1_IRQHandler,
+    [16u + 19u] = CAN1_TX_IRQHandler,
+    [16u + 20u] = CAN1_RX0_IRQHandler,
+    [16u + 22u] = CAN1_SCE_IRQHandler,
 };
 
 /* A bug got us here: outputs off (TIM1 main output disable), then wait for the IWDG to reset the

@@ -50,20 +50,52 @@ size_t hal_uart_write(const uint8_t *buf, size_t len)
     return len;
 }
 
+/* CAN: frames the core sent are captured, frames a test pushed are received (tests/test_can_mcu.py) */
+#define TB_CAN_CAP 1024u
+typedef struct {
+    uint32_t id;
+    uint8_t len;
+    uint8_t data[8];
+} tb_can_frame_t;
+static tb_can_frame_t can_tx[TB_CAN_CAP];
+static size_t can_tx_len;
+static tb_can_frame_t can_rx[TB_CAN_CAP];
+static size_t can_rx_len;
+static size_t can_rx_pos;
+static uint8_t can_tec;
+static uint8_t can_rec;
+static uint16_t can_bus_offs;
+
 bool hal_can_send(uint32_t id, const uint8_t *data, uint8_t len)
 {
-    (void)id;
-    (void)data;
-    (void)len;
-    return false;
+    if (can_off || can_tx_len >= TB_CAN_CAP || len > 8u) {
+        return false;
+    }
+    can_tx[can_tx_len].id = id;
+    can_tx[can_tx_len].len = len;
+    memcpy(can_tx[can_tx_len].data, data, len);
+    can_tx_len++;
+    return true;
 }
 
 bool hal_can_recv(uint32_t *id, uint8_t *data, uint8_t *len)
 {
-    (void)id;
-    (void)data;
-    (void)len;
-    return false;
+    if (can_rx_pos == can_rx_len) {
+        can_rx_pos = can_rx_len = 0;
+        return false;
+    }
+    *id = can_rx[can_rx_pos].id;
+    *len = can_rx[can_rx_pos].len;
+    memcpy(data, can_rx[can_rx_pos].data, *len);
+    can_rx_pos++;
+    return true;
+}
+
+void hal_can_counters(uint8_t *tec, uint8_t *rec, uint16_t *bus_offs)
+{
+    *tec = can_tec;
+    *rec = can_rec;
+    *bus_offs = can_bus_offs;
 }
 
 bool hal_can_bus_off(void) { return can_off; }
@@ -102,6 +134,10 @@ void tb_reset(void)
     iwdg_boot = false;
     can_off = false;
     bootloader_calls = 0;
+    can_tx_len = can_rx_len = can_rx_pos = 0;
+    can_tec = can_rec = 0;
+    can_bus_offs = 0;
+    mc_can_enable(0);
 }
 
 void tb_set_time_us(uint64_t t) { now_us = t; }
@@ -114,6 +150,40 @@ uint32_t tb_iwdg_kicks(void) { return iwdg_kicks; }
 uint32_t tb_bootloader_calls(void) { return bootloader_calls; }
 uint8_t tb_out_config(void) { return out_config; }
 int16_t tb_out(int i) { return outs[i ? 1 : 0]; }
+
+/* Queue one received CAN frame for the next mc_poll (len <= 8). Returns false when full. */
+bool tb_can_push(uint32_t id, const uint8_t *data, uint8_t len)
+{
+    if (can_rx_len >= TB_CAN_CAP || len > 8u) {
+        return false;
+    }
+    can_rx[can_rx_len].id = id;
+    can_rx[can_rx_len].len = len;
+    memcpy(can_rx[can_rx_len].data, data, len);
+    can_rx_len++;
+    return true;
+}
+
+/* Take the oldest captured CAN frame: returns its length, -1 when none (data: 8 bytes). */
+int tb_can_take(uint32_t *id, uint8_t *data)
+{
+    if (can_tx_len == 0u) {
+        return -1;
+    }
+    *id = can_tx[0].id;
+    int n = can_tx[0].len;
+    memcpy(data, can_tx[0].data, (size_t)n);
+    memmove(can_tx, can_tx + 1, (can_tx_len - 1u) * sizeof can_tx[0]);
+    can_tx_len--;
+    return n;
+}
+
+void tb_set_can_counters(uint8_t tec, uint8_t rec, uint16_t bus_offs)
+{
+    can_tec = tec;
+    can_rec = rec;
+    can_bus_offs = bus_offs;
+}
 
 /* Queue link bytes for the next mc_poll. Returns bytes accepted. */
 size_t tb_rx_push(const uint8_t *data, size_t len)
