@@ -113,3 +113,38 @@ def test_progress_bar_and_lines() -> None:
     q.finish()
     q.info("hello")
     assert quiet.getvalue() == ""
+
+
+def test_sync_does_not_take_chatter_for_an_ack() -> None:
+    import os
+    import threading
+    import time
+    import tty
+
+    from tools.stm32boot.session import Session
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    stop = threading.Event()
+
+    def chatter() -> None:  # an application streaming bytes that look like ACKs
+        while not stop.is_set():
+            try:
+                os.write(master, b"\x79" * 64)
+            except BlockingIOError:
+                pass  # nobody reading: drop, as a UART would
+            time.sleep(0.005)
+
+    thread = threading.Thread(target=chatter, daemon=True)
+    thread.start()
+    port = Port(os.ttyname(slave), 115200, "none")
+    try:
+        port.open()
+        assert not Session(port).try_sync(0.5)
+    finally:
+        stop.set()
+        thread.join()
+        port.close()
+        os.close(master)
+        os.close(slave)

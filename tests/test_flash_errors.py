@@ -100,5 +100,6 @@ def test_usage_errors() -> None:
     line = _one_line_error(run_flash("--port", "/dev/null", "--reset-map", "boot0=cts", "--enter",
                                      "dtr-rts", "--dry-run", "x.bin"), code=2)
     assert "--reset-map: 'boot0=cts' is not boot0=[!]rts|dtr" in line
-    result = run_flash("--port", "/dev/null", "--base", "nowhere", "x.bin")
-    assert result.returncode == 2 and "not an address" in result.stderr
+    assert "not an address" in _one_line_error(run_flash("--port", "/dev/null", "--base", "nowhere",
+                                                         "x.bin"), code=2)
+    assert "--port" in _one_line_error(run_flash("x.bin"), code=2)

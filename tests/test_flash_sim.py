@@ -171,6 +171,18 @@ def test_via_app_entry_and_back_after_go(tmp_path: Path) -> None:
     assert flash[:len(second)] == second
 
 
+def test_via_app_disarms_an_armed_application_first(tmp_path: Path) -> None:
+    image = _random(4 * KIB, 9)
+    (tmp_path / "a.bin").write_bytes(image)
+    with BootSim(tmp_path, "--app-mode", "--app-armed") as sim:
+        out = _ok(run_flash("--port", str(sim.link), *PTY, "--verify", str(tmp_path / "a.bin")))
+        log = sim.log.read_text()
+        flash = sim.stop()
+    assert "application jumped to the bootloader" in out
+    assert "ENTER_BOOTLOADER refused in state STOPPING" in log  # the first try, mid-ramp
+    assert flash[:len(image)] == image
+
+
 def test_wrong_chip_id_names_both(tmp_path: Path) -> None:
     fw = tmp_path / "fw.bin"
     fw.write_bytes(b"\x00" * 64)

@@ -32,8 +32,13 @@ def _address(text: str) -> int:
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, like every other error of this tool
+        self.exit(2, "flash.py: error: %s (see --help)\n" % message)
+
+
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="flash.py", description=__doc__.split("\n\n")[0])
+    ap = _Parser(prog="flash.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("firmware", nargs="?", metavar="FIRMWARE", help=".bin, .elf or .hex image")
     ap.add_argument("--port", required=True, help="serial port or pyserial URL (e.g. /dev/ttyUSB0)")
     ap.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")

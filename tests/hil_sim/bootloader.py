@@ -40,6 +40,8 @@ def _parser(command: str) -> argparse.ArgumentParser:
                     help="preload flash with this content at 0x08000000 (a previously flashed chip)")
     ap.add_argument("--app-mode", action="store_true",
                     help="start as our application; ENTER_BOOTLOADER switches to the ROM")
+    ap.add_argument("--app-armed", action="store_true",
+                    help="with --app-mode: the application starts ARMED (needs DISARM and a ramp)")
     ap.add_argument("--pid", type=_int, default=0x0413, help="product id GET_ID answers (default 0x0413)")
     ap.add_argument("--legacy-erase", action="store_true",
                     help="offer ERASE 0x43 instead of EXTENDED_ERASE 0x44 (older STM32 ROMs)")
@@ -113,7 +115,8 @@ def main(argv: list[str], command: str = "bootloader") -> int:
         while True:
             if in_app:
                 from tests.hil_sim.boot_app import run_app  # needs firmware.protocol only here
-                run_app(link, log=not args.quiet)
+                run_app(link, log=not args.quiet, armed=args.app_armed)
+                args.app_armed = False  # after a GO the new application boots DISARMED
             go = rom.serve()
             _dump(memory, args.image_out)
             in_app = True  # the jump: the application runs until it is asked to go back

@@ -158,6 +158,6 @@ def run(opts: Options, progress: Progress, chip: Chip = STM32F405) -> int:
         if plan.go is not None:
             session.go(plan.go)
             progress.info("go: started the application at 0x%08X" % plan.go)
-        elif opts.enter == "dtr-rts":
-            entry.leave_dtr_rts(port, rmap)
+        if opts.enter == "dtr-rts":
+            entry.leave_dtr_rts(port, rmap)  # BOOT0 low: a later reset boots the application
     return 0

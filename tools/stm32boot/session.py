@@ -67,9 +67,9 @@ class Session:
             self.port.flush_input()
             self.port.write(bytes([SYNC]))
             answer = self.port.read(1, 0.1)
-            if answer and answer[0] in (ACK, NACK):
-                time.sleep(0.01)  # a late answer to an earlier 0x7F must not be taken for an ACK
-                self.port.flush_input()
+            # The ROM answers 0x7F with exactly one byte; more bytes behind it are an
+            # application's chatter that happened to contain 0x79 or 0x1F.
+            if answer and answer[0] in (ACK, NACK) and not self.port.read(64, 0.0):
                 return True
             if time.monotonic() >= deadline:
                 return False
