@@ -148,3 +148,47 @@ def test_sync_does_not_take_chatter_for_an_ack() -> None:
         port.close()
         os.close(master)
         os.close(slave)
+
+
+def test_manual_entry_on_a_terminal_prompts_and_shows_a_bar(tmp_path: Path) -> None:
+    """flash.py on a real terminal (a pty as its stdin/stdout): it asks, waits for Enter, and
+    draws progress bars."""
+    import os
+    import select
+    import subprocess
+    import sys
+    import time
+
+    from tests.hil_sim.boot_harness import FLASH_PY, ROOT
+
+    fw = tmp_path / "fw.bin"
+    fw.write_bytes(bytes(range(256)) * 8)
+    with BootSim(tmp_path) as sim:
+        master, slave = os.openpty()
+        proc = subprocess.Popen([sys.executable, str(FLASH_PY), "--port", str(sim.link), "--parity",
+                                 "none", "--enter", "manual", "--verify", str(fw)],
+                                cwd=ROOT, stdin=slave, stdout=slave, stderr=slave)
+        os.close(slave)
+        seen = b""
+
+        def read_until(marker: bytes, timeout: float = 20) -> None:
+            nonlocal seen
+            deadline = time.monotonic() + timeout
+            while marker not in seen and time.monotonic() < deadline:
+                if select.select([master], [], [], 0.1)[0]:
+                    try:
+                        seen += os.read(master, 4096)
+                    except OSError:  # EIO: the child closed the terminal
+                        break
+            assert marker in seen, seen
+
+        read_until(b"then press Enter")
+        assert sim.log.read_text().count("synchronised") == 0  # nothing sent before Enter
+        os.write(master, b"\n")
+        read_until(b"verify  [")
+        assert proc.wait(20) == 0
+        read_until(b"100%")
+        os.close(master)
+        flash = sim.stop()
+    assert b"write   [" in seen and b"KiB/s" in seen
+    assert flash[:2048] == fw.read_bytes()
