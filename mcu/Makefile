@@ -2,12 +2,13 @@
 #   make host        gcc -O2                       -> build/host/motor_ctrl
 #   make host-asan   gcc ASan/UBSan                 -> build/host-asan/motor_ctrl
 #   make stm32f405   arm-none-eabi-gcc (Cortex-M4F) -> build/stm32f405/motor_ctrl.{elf,bin,hex,map}
-#   make netduinoplus2  the same core for QEMU's netduinoplus2 (-DBOARD_QEMU; USART1 only so far)
+#   make netduinoplus2  the same core for QEMU's netduinoplus2 (-DBOARD_QEMU, plant port on USART2)
+#                    -> build/netduinoplus2/motor_ctrl.{elf,bin,map}, size.txt
 #   make lib         core as a shared library for the ctypes tests -> build/lib/libmc_core.so
 #   make lib-asan    the same under ASan/UBSan (LD_PRELOAD libasan) -> build/lib-asan/libmc_core.so
 #   make tools       frame vector checker + parser bench (plain and ASan) -> build/tools/
 #   make fuzz        clang libFuzzer over decoder + command handler -> build/fuzz/fuzz_frames
-#   make all         host host-asan stm32f405 lib lib-asan tools
+#   make all         host host-asan stm32f405 netduinoplus2 lib lib-asan tools
 # Build id: the first 32 bits of SHA-256 over the board name, the image's sources (core + board
 # files) and this Makefile, so the same sources give the same id; written as hex to
 # build/<board>/build_id.txt and compiled in (HELLO reports it; symbol mc_build_id in the ELF).
@@ -29,7 +30,7 @@ STM_ID    := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_
 
 .PHONY: all host host-asan stm32f405 netduinoplus2 lib lib-asan tools fuzz clean check-cross
 
-all: host host-asan stm32f405 lib lib-asan tools
+all: host host-asan stm32f405 netduinoplus2 lib lib-asan tools
 
 host: $(B)/host/motor_ctrl $(B)/host/build_id.txt
 host-asan: $(B)/host-asan/motor_ctrl $(B)/host-asan/build_id.txt
@@ -101,15 +102,18 @@ $(B)/stm32f405/build_id.txt: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f4
 	@mkdir -p $(@D)
 	@echo $(STM_ID) > $@
 
-QEMU_ID := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile,netduinoplus2)
-$(B)/netduinoplus2/motor_ctrl.elf: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile
+# QEMU netduinoplus2: the STM32 board file with -DBOARD_QEMU plus the USART2 plant port.
+QEMU_SRC := $(STM_SRC) board/netduinoplus2.c
+QEMU_ID := $(call id_of,$(QEMU_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h board/netduinoplus2.h Makefile,netduinoplus2)
+$(B)/netduinoplus2/motor_ctrl.elf: $(QEMU_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h board/netduinoplus2.h Makefile
 	@mkdir -p $(@D)
 	$(CROSS)gcc $(filter-out -DBUILD_ID=%,$(STM_CFLAGS)) -DBUILD_ID=0x$(QEMU_ID)u -DBOARD_QEMU \
 	    -DBOARD_ID=BOARD_NETDUINOPLUS2 -T board/stm32f405.ld -nostartfiles --specs=nano.specs \
-	    --specs=nosys.specs -Wl,--gc-sections -Wl,-Map=$(B)/netduinoplus2/motor_ctrl.map -o $@ $(STM_SRC) -lm
+	    --specs=nosys.specs -Wl,--gc-sections -Wl,-Map=$(B)/netduinoplus2/motor_ctrl.map -o $@ $(QEMU_SRC) -lm
 	$(CROSS)objcopy -O binary $@ $(B)/netduinoplus2/motor_ctrl.bin
+	$(CROSS)size $@ | tee $(B)/netduinoplus2/size.txt
 
-$(B)/netduinoplus2/build_id.txt: $(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile
+$(B)/netduinoplus2/build_id.txt: $(QEMU_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h board/netduinoplus2.h Makefile
 	@mkdir -p $(@D)
 	@echo $(QEMU_ID) > $@
 

@@ -15,7 +15,8 @@
  *
  * QEMU netduinoplus2 (make netduinoplus2) reuses this file with -DBOARD_QEMU: no waiting on RCC
  * ready bits (RCC is not emulated), no GPIO/IWDG set-up, polled UART TX (QEMU raises no TXE
- * interrupt), encoders read 0. Its plant port on USART2 is a later issue. */
+ * interrupt); outputs, encoder counts and battery travel over the plant port on USART2
+ * (board/netduinoplus2.c, docs/qemu.md). */
 #include <stdbool.h>
 #include <stdint.h>
 #include <string.h>
@@ -24,6 +25,9 @@
 #include "../motor_ctrl.h"
 #include "../params.h"
 #include "stm32f405_regs.h"
+#ifdef BOARD_QEMU
+#include "netduinoplus2.h"
+#endif
 
 #ifndef BOARD_ID
 #define BOARD_ID BOARD_STM32F405
@@ -65,7 +69,14 @@ static uint16_t battery_mv;
 
 void SysTick_Handler(void)
 {
+#ifndef BOARD_QEMU
     ms_ticks++;
+#else
+    /* QEMU delivers SysTick late (and loses periods) when the host is busy: the milliseconds come
+     * from a free-running 1 MHz TIM2 that QEMU derives from its clock, so uptime follows wall time
+     * and the main loop catches up on late ticks one by one, as on a busy chip. */
+    ms_ticks = (uint32_t)(qemu_clock_us() / 1000u);
+#endif
 }
 
 void USART1_IRQHandler(void)
@@ -217,6 +228,9 @@ void hal_init(void)
     encoder_init(TIM5_BASE);
     adc_init();
     uart_init();
+#ifdef BOARD_QEMU
+    qemu_plant_init();             /* USART2 plant port, TIM2 clock: before the first SysTick */
+#endif
     SYST_RVR = SYSCLK_HZ / 1000u - 1u;
     SYST_CVR = 0u;
     SYST_CSR = 7u;                 /* processor clock, interrupt, enable */
@@ -294,6 +308,9 @@ static uint32_t duty_ccr(int16_t permille)
 
 void hal_outputs_write(int16_t out_a, int16_t out_b)
 {
+#ifdef BOARD_QEMU
+    qemu_plant_outputs(out_a, out_b);
+#endif
     if (out_mode == DRIVE_ACKERMANN) {
         TIM_CCR1(TIM1_BASE) = out_a > 0 ? (uint32_t)out_a : 0u;
         TIM_CCR2(TIM1_BASE) = out_b > 0 ? (uint32_t)out_b : 0u;
@@ -311,21 +328,24 @@ void hal_encoders_read(int32_t *enc_a, int32_t *enc_b)
     *enc_a = (int32_t)TIM_CNT(TIM2_BASE);
     *enc_b = (int32_t)TIM_CNT(TIM5_BASE);
 #else
-    /* QEMU's timers have no encoder mode (they would count the clock): the counts will come
-     * from the plant port on USART2 (later issue); until then the wheels stand still. */
-    *enc_a = 0;
-    *enc_b = 0;
+    /* QEMU's timers have no encoder mode (they would count the clock): the counts come from
+     * the plant port on USART2. */
+    qemu_plant_encoders(enc_a, enc_b);
 #endif
 }
 
 uint16_t hal_battery_mv(void)
 {
+#ifdef BOARD_QEMU
+    battery_mv = qemu_plant_battery_mv(); /* QEMU's ADC converts no input: the plant port says */
+#else
     /* Result of the conversion started last tick, then start the next one: never blocks. */
     if (ADC_SR(ADC1_BASE) & ADC_SR_EOC) {
         uint32_t raw = ADC_DR(ADC1_BASE) & 0xFFFu;
         battery_mv = (uint16_t)(raw * ADC_VREF_MV * BATTERY_DIVIDER / 4095u);
     }
     ADC_CR2(ADC1_BASE) |= ADC_CR2_SWSTART;
+#endif
     return battery_mv;
 }
 
@@ -333,6 +353,9 @@ uint32_t hal_millis(void) { return ms_ticks; }
 
 uint64_t hal_micros(void)
 {
+#ifdef BOARD_QEMU
+    return qemu_clock_us();
+#else
     uint32_t ms;
     uint32_t cvr;
     do {
@@ -340,6 +363,7 @@ uint64_t hal_micros(void)
         cvr = SYST_CVR;
     } while (ms != ms_ticks);
     return (uint64_t)ms * 1000u + (SYST_RVR - cvr) / (SYSCLK_HZ / 1000000u);
+#endif
 }
 
 void hal_iwdg_kick(void)
@@ -379,10 +403,16 @@ int main(void)
     mc_init(BOARD_ID, DRIVE_DIFFERENTIAL);
     uint32_t done = ms_ticks;
     for (;;) {
+#ifdef BOARD_QEMU
+        qemu_plant_poll();
+#endif
         mc_poll();
         if (ms_ticks != done) {
             done++;            /* one tick per SysTick; a late loop catches up tick by tick */
             mc_tick();
+#ifdef BOARD_QEMU
+            qemu_plant_send();
+#endif
         } else {
             __asm volatile("wfi");
         }

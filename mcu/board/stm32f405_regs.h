@@ -132,6 +132,7 @@
 #define SCB_AIRCR_RESET 0x05FA0004u   /* VECTKEY | SYSRESETREQ */
 
 #define IRQ_USART1      37u
+#define IRQ_USART2      38u
 
 #define SYSTEM_MEMORY   0x1FFF0000u   /* ROM bootloader (AN2606) */
 

@@ -31,6 +31,7 @@ void DebugMon_Handler(void) __attribute__((weak, alias("Default_Handler")));
 void PendSV_Handler(void) __attribute__((weak, alias("Default_Handler")));
 void SysTick_Handler(void) __attribute__((weak, alias("Default_Handler")));
 void USART1_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
+void USART2_IRQHandler(void) __attribute__((weak, alias("Default_Handler"))); /* QEMU plant port */
 void CAN1_TX_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));  /* stm32f405_can.c */
 void CAN1_RX0_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
 void CAN1_SCE_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
@@ -51,6 +52,7 @@ __attribute__((section(".isr_vector"), used)) static const vector_t vectors[16u 
     [14] = PendSV_Handler,
     [15] = SysTick_Handler,
     [16u + IRQ_USART1] = USART1_IRQHandler,
+    [16u + IRQ_USART2] = USART2_IRQHandler,
     [16u + 19u] = CAN1_TX_IRQHandler,
     [16u + 20u] = CAN1_RX0_IRQHandler,
     [16u + 22u] = CAN1_SCE_IRQHandler,

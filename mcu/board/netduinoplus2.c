@@ -1,0 +1,248 @@
+/* QEMU netduinoplus2: the plant port on USART2 (QEMU's serial1).
+ *
+ * The rest of the board is board/stm32f405.c built with -DBOARD_QEMU (see there). QEMU models no
+ * pins, no encoder mode and no ADC input worth reading, so the outputs, encoder counts and battery
+ * voltage travel over USART2 instead, as the records PLANT_IN / PLANT_OUT of docs/protocol.md:
+ *
+ *   wire:  COBS(record | crc16:u16 LE) 0x00       crc = CRC-16/CCITT-FALSE over the record
+ *
+ * PLANT_IN (32-byte record, 36 bytes on the wire) sets the encoder counts and battery voltage;
+ * PLANT_OUT (24 bytes, 28 on the wire) follows every 1 kHz control tick. A frame of the wrong length,
+ * CRC or kind is counted (plant_bad) and dropped; the decoder resynchronises at the next 0x00.
+ * Once a PLANT_IN has arrived, QEMU_PLANT_TIMEOUT_MS without one latches PLANT_LOST (outputs zero):
+ * the guest cannot see the simulator's socket close, so silence stands for it.
+ *
+ * QEMU's USART sends a byte at once on a DR write and raises no TXE interrupt: TX is polled. RX is
+ * by interrupt into a ring (QEMU hands over the next byte only after DR was read: no overruns). */
+#include <stdbool.h>
+#include <stdint.h>
+#include <string.h>
+
+#include "../hal.h"
+#include "../motor_ctrl.h"
+#include "../protocol.h"
+#include "netduinoplus2.h"
+#include "stm32f405_regs.h"
+
+#define USART2_BASE     0x40004400u
+#define RCC_APB1_USART2 (1u << 17)
+#define APB1_HZ         42000000u
+#define PLANT_BAUD      115200u     /* QEMU ignores the rate; set as on a real chip */
+#define TIM_CLK_HZ      1000000000u /* QEMU 7.2 clocks its STM32 timers at 1 GHz (the model's default) */
+
+#define PLANT_IN_LEN    32u
+#define PLANT_OUT_LEN   24u
+#define PLANT_STEP      1u
+#define PLANT_OUTPUTS   2u
+#define PLANT_IN_ENC    (PLANT_IN_LEN + 2u + 1u)    /* COBS of record + crc: one code byte per <254 */
+#define PLANT_OUT_WIRE  (PLANT_OUT_LEN + 2u + 1u + 1u)
+#define PLANT_RX_SIZE   256u                         /* power of two: index mask */
+
+void USART2_IRQHandler(void);
+
+static volatile uint8_t rx_buf[PLANT_RX_SIZE];
+static volatile uint16_t rx_head;   /* written by the ISR */
+static volatile uint16_t rx_tail;   /* written by the main loop */
+static volatile uint32_t rx_overruns;
+
+static struct {
+    uint8_t enc[PLANT_IN_ENC];      /* encoded bytes of the frame in progress */
+    uint8_t n;
+    bool overflow;
+    int32_t enc_a;
+    int32_t enc_b;
+    uint16_t battery_mv;
+    int16_t out_a;
+    int16_t out_b;
+    uint64_t out_time_us;
+    bool seen;                      /* a valid PLANT_IN has arrived */
+    bool lost;                      /* PLANT_LOST raised for the current silence */
+    uint32_t last_in_ms;
+    uint32_t frames_in;
+    uint32_t bad;                   /* frames dropped: length, CRC or kind */
+} pl;
+
+void USART2_IRQHandler(void)
+{
+    uint32_t sr = USART_SR(USART2_BASE);
+    if (sr & (USART_SR_RXNE | USART_SR_ORE)) {
+        uint8_t b = (uint8_t)USART_DR(USART2_BASE);
+        uint16_t next = (uint16_t)((rx_head + 1u) & (PLANT_RX_SIZE - 1u));
+        if (next != rx_tail) {
+            rx_buf[rx_head] = b;
+            rx_head = next;
+        } else {
+            rx_overruns++; /* the frame loses a byte; its CRC check counts it */
+        }
+    }
+}
+
+/* The clock: TIM2 free-running at 1 MHz (QEMU computes CNT from its own clock, so it does not drift
+ * when the host delays the guest; measured: its timer clock is 1 GHz, not the chip's 84 MHz),
+ * extended to 64 bit here; SysTick calls this every millisecond, far inside the 71-minute wrap. */
+static uint32_t clock_last;
+static uint64_t clock_high;
+
+static void clock_init(void)
+{
+    TIM_CR1(TIM2_BASE) = 0u;
+    TIM_SMCR(TIM2_BASE) = 0u;      /* board/stm32f405.c set encoder mode: internal clock instead */
+    TIM_PSC(TIM2_BASE) = TIM_CLK_HZ / 1000000u - 1u;
+    TIM_ARR(TIM2_BASE) = 0xFFFFFFFFu;
+    TIM_EGR(TIM2_BASE) = TIM_EGR_UG;
+    TIM_CNT(TIM2_BASE) = 0u;
+    clock_last = 0u;
+    clock_high = 0u;
+    TIM_CR1(TIM2_BASE) = TIM_CR1_CEN;
+}
+
+uint64_t qemu_clock_us(void)
+{
+    uint32_t primask;
+    __asm volatile("mrs %0, primask\n\tcpsid i" : "=r"(primask) : : "memory");
+    uint32_t cnt = TIM_CNT(TIM2_BASE);
+    if (cnt < clock_last) {
+        clock_high += 1ull << 32;
+    }
+    clock_last = cnt;
+    uint64_t us = clock_high | cnt;
+    __asm volatile("msr primask, %0" : : "r"(primask) : "memory");
+    return us;
+}
+
+void qemu_plant_init(void)
+{
+    clock_init();
+    memset(&pl, 0, sizeof pl);
+    pl.battery_mv = 12000u;
+    RCC_APB1ENR |= RCC_APB1_USART2;
+    USART_BRR(USART2_BASE) = (APB1_HZ + PLANT_BAUD / 2u) / PLANT_BAUD;
+    USART_CR2(USART2_BASE) = 0u;
+    USART_CR3(USART2_BASE) = 0u;
+    USART_CR1(USART2_BASE) = USART_CR1_UE | USART_CR1_TE | USART_CR1_RE | USART_CR1_RXNEIE;
+    NVIC_ISER(IRQ_USART2 / 32u) = 1u << (IRQ_USART2 % 32u);
+}
+
+/* COBS-decode src[0..n) into dst (cap bytes); returns the decoded length or -1 if malformed. */
+static int cobs_decode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap)
+{
+    size_t i = 0;
+    size_t o = 0;
+    while (i < n) {
+        uint8_t code = src[i++];
+        if (code == 0u || i + code - 1u > n) {
+            return -1;
+        }
+        for (uint8_t k = 1u; k < code; k++) {
+            if (o >= cap) {
+                return -1;
+            }
+            dst[o++] = src[i++];
+        }
+        if (code != 0xFFu && i < n) {
+            if (o >= cap) {
+                return -1;
+            }
+            dst[o++] = 0u;
+        }
+    }
+    return (int)o;
+}
+
+/* COBS-encode src[0..n) (n < 254) into dst, then the 0x00 delimiter; returns the wire length. */
+static size_t cobs_encode(const uint8_t *src, size_t n, uint8_t *dst)
+{
+    size_t code_at = 0;
+    size_t o = 1;
+    uint8_t code = 1u;
+    for (size_t i = 0; i < n; i++) {
+        if (src[i] == 0u) {
+            dst[code_at] = code;
+            code_at = o++;
+            code = 1u;
+        } else {
+            dst[o++] = src[i];
+            code++;
+        }
+    }
+    dst[code_at] = code;
+    dst[o++] = 0u;
+    return o;
+}
+
+static void frame_done(void)
+{
+    uint8_t rec[PLANT_IN_LEN + 2u];
+    int len = pl.overflow ? -1 : cobs_decode(pl.enc, pl.n, rec, sizeof rec);
+    pl.n = 0;
+    pl.overflow = false;
+    if (len != (int)sizeof rec || proto_crc16(0xFFFFu, rec, PLANT_IN_LEN) != proto_get_u16(&rec[PLANT_IN_LEN])
+        || rec[0] != PLANT_STEP) {
+        pl.bad++;
+        return;
+    }
+    pl.enc_a = (int32_t)proto_get_u32(&rec[4]);
+    pl.enc_b = (int32_t)proto_get_u32(&rec[8]);
+    pl.battery_mv = proto_get_u16(&rec[12]);
+    pl.frames_in++;
+    pl.seen = true;
+    pl.lost = false;
+    pl.last_in_ms = hal_millis();
+}
+
+void qemu_plant_poll(void)
+{
+    uint16_t tail = rx_tail;
+    while (tail != rx_head) {
+        uint8_t b = rx_buf[tail];
+        tail = (uint16_t)((tail + 1u) & (PLANT_RX_SIZE - 1u));
+        if (b == 0u) {
+            if (pl.n > 0u || pl.overflow) {
+                frame_done();
+            }
+        } else if (pl.n < sizeof pl.enc) {
+            pl.enc[pl.n++] = b;
+        } else {
+            pl.overflow = true;
+        }
+    }
+    rx_tail = tail;
+    if (pl.seen && !pl.lost && hal_millis() - pl.last_in_ms > QEMU_PLANT_TIMEOUT_MS) {
+        pl.lost = true;
+        mc_fault_now(FAULT_PLANT_LOST); /* latched; outputs zero at once */
+    }
+}
+
+void qemu_plant_outputs(int16_t out_a, int16_t out_b)
+{
+    pl.out_a = out_a;
+    pl.out_b = out_b;
+    pl.out_time_us = hal_micros();
+}
+
+void qemu_plant_send(void)
+{
+    uint8_t rec[PLANT_OUT_LEN + 2u];
+    uint8_t wire[PLANT_OUT_WIRE];
+    memset(rec, 0, sizeof rec);
+    rec[0] = PLANT_OUTPUTS;
+    rec[1] = mc_state();
+    proto_put_u16(&rec[2], mc_faults());
+    proto_put_u16(&rec[4], (uint16_t)pl.out_a);
+    proto_put_u16(&rec[6], (uint16_t)pl.out_b);
+    proto_put_u32(&rec[16], (uint32_t)pl.out_time_us);
+    proto_put_u32(&rec[20], (uint32_t)(pl.out_time_us >> 32));
+    proto_put_u16(&rec[PLANT_OUT_LEN], proto_crc16(0xFFFFu, rec, PLANT_OUT_LEN));
+    size_t n = cobs_encode(rec, sizeof rec, wire);
+    for (size_t i = 0; i < n; i++) {
+        USART_DR(USART2_BASE) = wire[i]; /* QEMU: sent at once, TXE always set */
+    }
+}
+
+void qemu_plant_encoders(int32_t *enc_a, int32_t *enc_b)
+{
+    *enc_a = pl.enc_a;
+    *enc_b = pl.enc_b;
+}
+
+uint16_t qemu_plant_battery_mv(void) { return pl.battery_mv; }
