@@ -1,7 +1,7 @@
 """Link contract suite: firmware/hal/link.py backends against the real host build of the MCU program.
 
-One suite for every link kind (only "serial" now: the MCU's UART on a pty; "can" joins when the host
-board gets its slcan channel). Timing is asserted only with the MCU's own clock (telemetry
+One suite for every link kind: "serial" (the MCU's UART on a pty) and "can" (python-can's stock
+slcan backend on the host board's slcan adapter pty, node 1, 500 kbit/s). Timing is asserted only with the MCU's own clock (telemetry
 uptime_ms) and generous wall-clock timeouts.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from tests.hil_sim.mcu_runner import HostMcu
 
 pytestmark = pytest.mark.timeout(120)
 
-KINDS = ["serial"]
+KINDS = ["serial", "can"]
 CFG = load_config()
 
 
@@ -29,15 +29,23 @@ def binary():
 
 
 @pytest.fixture
-def mcu(tmp_path, binary):
-    with HostMcu(tmp_path, clock="realtime", plant=False, binary=binary) as m:
+def mcu(tmp_path, binary, kind):
+    with HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can", binary=binary) as m:
         yield m
 
 
 def link_config(kind: str, mcu: HostMcu, **changes):
     if kind == "serial":
         changes.setdefault("port", mcu.link_path)
+    else:
+        changes.setdefault("interface", "slcan")
+        changes.setdefault("channel", mcu.can_path)
     return replace(CFG, "link", kind=kind, **changes).link
+
+
+def path_of(kind: str, mcu: HostMcu) -> str:
+    """The path the link opens (what udev would remove on unplug)."""
+    return mcu.link_path if kind == "serial" else mcu.can_path
 
 
 @pytest.fixture(params=KINDS)
@@ -71,8 +79,26 @@ def pump(link: Link, until, timeout_s: float = 5.0, sending=None, period_s: floa
         time.sleep(0.001)
 
 
-def inject_garbage(kind: str, link: Link) -> None:
-    """Put undecodable traffic on the wire the way this backend's medium can carry it."""
+def inject_garbage(kind: str, link: Link) -> tuple[int, int, int]:
+    """Put undecodable traffic on the wire the way this backend's medium can carry it; return the
+    expected increments of the MCU's (crc_errors, length_errors, unknown_types)."""
+    if kind == "can":
+        import can
+        from firmware import can_map as M
+
+        def frame(arb_id, data=b"", **kw):
+            link._bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False, **kw))
+
+        frame(M.can_id(1, P.SETPOINT), b"\x01\x00\x10\x00\x00")          # DLC 5: length
+        frame(M.can_id(1, P.ARM))                                        # DLC 0 (no seq): length
+        frame(M.can_id(1, 0x1F), b"\x00\x00")                             # unknown number
+        frame(M.can_id(1, M.TEL_STATE), bytes(8))                        # MCU->computer number: unknown
+        frame(M.can_id(2, P.SETPOINT), b"\x01\x00\x10\x00\x00\x00")      # node 2: ignored
+        frame(M.can_id(3, P.ARM), b"\x01\x00")                             # node 3: ignored
+        link._bus.send(can.Message(arbitration_id=M.can_id(1, P.ARM), data=b"\x01\x00",
+                                   is_extended_id=True))                 # 29-bit id: ignored
+        frame(M.can_id(1, P.ARM), is_remote_frame=True, dlc=2)           # remote frame: ignored
+        return 0, 2, 2
     if kind == "serial":
         sp = bytearray(P.frame_bytes(P.SETPOINT, 1, P.setpoint_payload(0x1234, 0x5678)))
         sp[5] ^= 0x10                                    # a payload bit: CRC error
@@ -80,8 +106,8 @@ def inject_garbage(kind: str, link: Link) -> None:
                         + bytes(sp)                        # crc
                         + b"\x09\x01\x00"                  # code byte past the end: cobs
                         + P.frame_bytes(0x55, 3, b"\x01"))   # unknown type
-    else:
-        raise NotImplementedError(kind)
+        return 1, 2, 1
+    raise NotImplementedError(kind)
 
 
 # ---- tests ---------------------------------------------------------------------------------------
@@ -169,11 +195,16 @@ def test_garbage_bytes_counted(kind, link):
     pump(link, lambda: link.telemetry_count > 0)
     t = link.telemetry
     t0 = (t.crc_errors, t.length_errors, t.unknown_types)
-    inject_garbage(kind, link)
-    pump(link, lambda: t.crc_errors > t0[0] and t.length_errors >= t0[1] + 2 and t.unknown_types > t0[2])
-    assert t.crc_errors == t0[0] + 1
-    assert t.length_errors == t0[1] + 2                 # a too-short frame and a bad COBS frame
-    assert t.unknown_types == t0[2] + 1
+    state0 = t.state
+    want = inject_garbage(kind, link)
+    pump(link, lambda: t.crc_errors - t0[0] >= want[0] and t.length_errors - t0[1] >= want[1]
+         and t.unknown_types - t0[2] >= want[2])
+    n0 = link.telemetry_count
+    pump(link, lambda: link.telemetry_count > n0 + 2)        # anything late would show by now
+    assert t.crc_errors == t0[0] + want[0]
+    assert t.length_errors == t0[1] + want[1]           # serial: a too-short frame and a bad COBS frame
+    assert t.unknown_types == t0[2] + want[2]
+    assert t.state == state0                            # nothing reached the command handler
     # the link still works afterwards
     assert link.wait_hello(5.0).protocol_version == P.PROTOCOL_VERSION
 
@@ -214,7 +245,7 @@ def test_watchdog_trips_when_the_host_stops_sending(link):
 
 def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
     clock = time.monotonic_ns
-    first = HostMcu(tmp_path, clock="realtime", plant=False, binary=binary).start()
+    first = HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can", binary=binary).start()
     try:
         cfg = link_config(kind, first, reconnect_min_s=0.05, reconnect_max_s=0.4)
         with open_link(cfg, clock) as lk:
@@ -225,8 +256,8 @@ def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
             # the path goes with it, as udev removes /dev/serial/by-id links on unplug (the host
             # build leaves its symlink behind, and the dead pty's number can be reused by any
             # other pty on the machine: reopening it would reach a stranger)
-            if os.path.lexists(first.link_path):
-                os.unlink(first.link_path)
+            if os.path.lexists(path_of(kind, first)):
+                os.unlink(path_of(kind, first))
             deadline = time.monotonic() + 5.0
             while lk.connected and time.monotonic() < deadline:
                 lk.poll()
@@ -242,9 +273,10 @@ def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
                 lk.service(clock())
                 time.sleep(0.005)
             assert not lk.connected and lk.counters.reconnects == 0
-            second = HostMcu(tmp_path, clock="realtime", plant=False, binary=binary).start()
+            second = HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can",
+                             binary=binary).start()
             try:
-                assert second.link_path == first.link_path
+                assert path_of(kind, second) == path_of(kind, first)
                 deadline = time.monotonic() + 10.0
                 while not (lk.connected and lk.hello is not None) and time.monotonic() < deadline:
                     lk.service(clock())
@@ -265,7 +297,7 @@ def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
 
 def test_open_missing_port_names_it(kind, tmp_path):
     path = str(tmp_path / "no_such_port")
-    cfg = replace(CFG, "link", kind=kind, port=path).link
+    cfg = replace(CFG, "link", kind=kind, port=path, interface="slcan", channel=path).link
     with pytest.raises(LinkError) as err:
         open_link(cfg)
     msg = str(err.value)

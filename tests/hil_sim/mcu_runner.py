@@ -11,7 +11,9 @@
 processes with a lock file) and returns the product's path; make's output is in the RuntimeError
 when it fails.
 
-`HostMcu(workdir, clock=, drive=, plant=, can=, binary=)` runs one MCU process. Its UART is a pty
+`HostMcu(workdir, clock=, drive=, plant=, can=, binary=)` runs one MCU process (`can=True`: its CAN
+side too, as an slcan adapter on a second pty symlinked to `workdir/mcu_can`, `can_path`, node 1;
+in lockstep pass the CAN link's tx_bytes as `link_rx_total`). Its UART is a pty
 whose slave is symlinked to `workdir/mcu_uart` (`link_path`). The plant port is a unix socket
 `workdir/mcu_plant.sock` on which the MCU listens and this runner connects (TCP on 127.0.0.1 with
 an ephemeral port when the path would be too long for a unix socket); `plant=False` runs with
@@ -123,8 +125,6 @@ class HostMcu:
             raise ValueError("drive must be differential or ackermann, not %r" % drive)
         if clock == "lockstep" and not plant:
             raise ValueError("lockstep needs the plant port (it carries the clock)")
-        if can:
-            raise NotImplementedError("the CAN (slcan) link of the host board is a later issue")
         self.workdir = Path(workdir)
         self.clock = clock
         self.drive = drive
@@ -133,7 +133,11 @@ class HostMcu:
         self.start_timeout = start_timeout
         self.step_timeout = step_timeout
         self.link_path = str(self.workdir / "mcu_uart")
-        self.can_path: str | None = None
+        self.can = can
+        # can=True: the MCU's CAN side as an slcan adapter on a second pty, symlinked here
+        # (python-can: can.Bus(interface="slcan", channel=can_path, bitrate=500000))
+        self.can_path: str | None = str(self.workdir / "mcu_can") if can else None
+        self.can_slave: str | None = None
         self.uart_slave: str | None = None     # the pty slave the symlink points to
         self.plant_address: str | None = None
         self.proc: subprocess.Popen | None = None
@@ -157,6 +161,8 @@ class HostMcu:
             plant_arg = "tcp:0"
         args = [str(binary), "--uart", "pty:" + self.link_path, "--plant", plant_arg,
                 "--clock", self.clock, "--drive", self.drive]
+        if self.can:
+            args += ["--can-slcan", "pty:" + self.can_path]
         stderr = open(self._stderr_path, "wb")
         try:
             self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -182,7 +188,8 @@ class HostMcu:
         fd = self.proc.stdout.fileno()
         with selectors.DefaultSelector() as sel:
             sel.register(fd, selectors.EVENT_READ)
-            while self.uart_slave is None or (want_plant and self.plant_address is None):
+            while (self.uart_slave is None or (want_plant and self.plant_address is None)
+                   or (self.can and self.can_slave is None)):
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise McuError("no banner from the MCU within %.1f s; stderr: %s"
@@ -197,7 +204,9 @@ class HostMcu:
                 while b"\n" in buf:
                     line, buf = buf.split(b"\n", 1)
                     word, _, rest = line.decode().partition(" ")
-                    if word == "uart":
+                    if word == "can":
+                        self.can_slave = rest
+                    elif word == "uart":
                         self.uart_slave = rest
                     elif word == "plant":
                         self.plant_address = rest
