@@ -4,19 +4,29 @@ The link runs in the vehicle process beside the control loop, so what matters is
 its thread takes at full telemetry with a ground station talking to it, and (2) how late a 100 Hz
 timer loop in the same process wakes with the link active versus not started. The ground station
 is a separate process (pymavlink), as on a real vehicle, so its own parsing does not share our GIL.
-`loop_jitter_p99_us_gcs` proper needs the vehicle loop's bench (bench/loop.py); until it exists the
-timer loop stands in for the control loop and the figure says so.
+`loop_jitter_p99_us_gcs` is the real loop's: VehicleLoop in this process at 100 Hz (replay camera,
+host build of the MCU on a pty, as bench/loop.py runs it), once without the link and once with
+GcsLink over LoopPort and that ground station talking to it.
 """
 from __future__ import annotations
 
+import gc
+import os
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
 
 from firmware.config import load_config, replace
 from firmware.gcs import GcsLink, VehicleSnapshot
+from firmware.gcs.loop_port import LoopPort
+
+REPO = Path(__file__).resolve().parents[1]
+LOOP_HZ = 100
+LOOP_SECONDS = 8.0
+PAIRS = 2                        # runs without / with the link, interleaved; figures are means
 
 RUN_S = 5.0
 TIMER_HZ = 100
@@ -118,20 +128,91 @@ def _active_run(telemetry_hz: float, with_timer: bool) -> dict[str, float]:
     return out
 
 
+def _start_gcs_client(port: int, seconds: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", GCS_SCRIPT, str(port), str(seconds)],
+                            stdout=subprocess.PIPE, text=True, cwd=REPO)
+
+
+def _loop_run(cfg_path: Path, with_gcs: bool) -> dict:
+    """One steady-state run of the real loop; its own stats(), plus the link's when active."""
+    from firmware.loop import VehicleLoop
+    overlay = cfg_path.with_name("gcs.toml")
+    overlay.write_text('[gcs]\nenabled = true\nurl = "udpin:127.0.0.1:0"\n')
+    cfg = load_config(cfg_path, overlay)
+    loop = VehicleLoop(cfg)
+    link = client = None
+    try:
+        loop.start()
+        if with_gcs:
+            link = GcsLink(cfg, LoopPort(loop), overlay=overlay).start()
+            client = _start_gcs_client(link.local_address[1], LOOP_SECONDS + 3.0)
+        loop.run(int(LOOP_HZ * (LOOP_SECONDS + 1.5)))      # + boot and arming
+        stats = loop.stats()
+        if link is not None:
+            stats["gcs"] = link.stats()
+        return stats
+    finally:
+        loop.shutdown("bench")             # first: zero and DISARM while the MCU still hears us
+        if link is not None:
+            link.stop()
+        if client is not None:
+            client.wait(30)
+        if loop._on_gc in gc.callbacks:    # the loop froze and disabled the GC at READY
+            gc.callbacks.remove(loop._on_gc)
+        gc.unfreeze()
+        gc.enable()
+
+
+def loop_jitter() -> dict[str, float | int | str]:
+    sys.path.insert(0, str(REPO))
+    from tests.hil_sim.mcu_runner import HostMcu, build
+    from tests.test_loop_run import make_frames, write_config
+
+    build("host")
+    with tempfile.TemporaryDirectory(prefix="bench-gcs-") as tmp:
+        tmp = Path(tmp)
+        frames = make_frames(tmp / "f", "L" * 12)
+        with HostMcu(tmp / "mcu", plant=False) as mcu:
+            cfg = write_config(tmp / "c.toml", frames, mcu.link_path,
+                               camera={"replay_fps": float(LOOP_HZ)},
+                               loop={"rate_hz": float(LOOP_HZ), "status_period_s": 2.0})
+            runs: dict[bool, list[dict]] = {False: [], True: []}
+            for _ in range(PAIRS):               # interleaved, so a load change hits both sides
+                for with_gcs in (False, True):
+                    runs[with_gcs].append(_loop_run(cfg, with_gcs))
+
+    def mean(with_gcs: bool, key: str) -> float:
+        return round(sum(r[key] for r in runs[with_gcs]) / len(runs[with_gcs]), 1)
+
+    return {
+        "loop_jitter_p99_us_nogcs": mean(False, "jitter_p99_us"),
+        "loop_jitter_p99_us_gcs": mean(True, "jitter_p99_us"),
+        "loop_jitter_max_us_nogcs": mean(False, "jitter_max_us"),
+        "loop_jitter_max_us_gcs": mean(True, "jitter_max_us"),
+        "loop_tick_cpu_us_gcs": mean(True, "tick_cpu_p50_us"),
+        "loop_missed_ticks_gcs": sum(r["missed"] for r in runs[True]),
+        "gcs_loop_rx_messages": sum(r["gcs"]["rx_messages"] for r in runs[True]),
+        "gcs_bench_loadavg_1min": round(os.getloadavg()[0], 2),
+    }
+
+
 def measure() -> dict[str, float | int | str]:
     idle = _timer_loop_lateness_us(RUN_S)
     active = _active_run(10.0, with_timer=True)
     fast = _active_run(50.0, with_timer=False)
-    return {
+    out: dict[str, float | int | str] = {
         "gcs_thread_cpu_ms_per_s": round(active["cpu_ms_per_s"], 2),
         "gcs_thread_cpu_ms_per_s_50hz": round(fast["cpu_ms_per_s"], 2),
         "gcs_messages_to_gcs_per_s": round(active["gcs_received"] / (RUN_S + 1.0), 1),
         "gcs_timer100_jitter_p99_us_idle": round(_p99(idle), 1),
         "gcs_timer100_jitter_p99_us_active": round(active["p99_us"], 1),
         "gcs_timer100_jitter_max_us_active": round(active["max_us"], 1),
-        "loop_jitter_p99_us_gcs": "not measured: needs the vehicle loop bench (bench/loop.py); "
-                                  "see gcs_timer100_jitter_* for a 100 Hz timer loop beside the link",
     }
+    try:
+        out.update(loop_jitter())
+    except Exception as exc:     # e.g. the MCU host build failing: say so instead of a figure
+        out["loop_jitter_p99_us_gcs_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
+    return out
 
 
 if __name__ == "__main__":
