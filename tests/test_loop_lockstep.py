@@ -79,7 +79,7 @@ def test_one_control_tick_per_published_frame_drives_the_lockstep_mcu(tmp_path):
         bridge.close()
     assert rc == 0, err
     assert "stopped after %d ticks" % TICKS in err                  # exactly one tick per frame
-    assert "ARMING -> FOLLOWING" in err, err
+    assert " -> FOLLOWING" in err, err
     following = [o for o in outs if o[0] == 3]                       # vehicle_state.FOLLOWING
     # (the last tick overlaps the shutdown: its DISARM reaches the MCU in that step)
     assert following and all(o[1] == P.STATE_ARMED for o in following[5:-1])

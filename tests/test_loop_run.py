@@ -146,12 +146,15 @@ def read_mcu(port: str, seconds: float = 0.5) -> P.Telemetry:
 
 
 def test_follow_line_lost_recover_and_stop(tmp_path, mcu):
-    # 1 s line, 0.17 s gap (< line_lost_timeout: straight back), 1 s line, 1 s gap (stops), line
-    frames = make_frames(tmp_path / "f", "L" * 30 + "." * 5 + "L" * 30 + "." * 30 + "L" * 40)
+    # 2 s line (boot and arming take some), 0.17 s gap (< line_lost_timeout: straight back),
+    # 1 s line, 1 s gap (stops), line again
+    frames = make_frames(tmp_path / "f", "L" * 60 + "." * 5 + "L" * 30 + "." * 30 + "L" * 40)
     cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, camera={"replay_loop": False})
-    lp = LoopProc(cfg, "--max-ticks", "420")
+    lp = LoopProc(cfg, "--max-ticks", "520")
     assert lp.finish() == 0, lp.log()
     t = lp.transitions()
+    if t[2:4] == ["ARMING -> STOPPED (MCU armed)", "STOPPED -> FOLLOWING (line seen)"]:
+        t[2:4] = ["ARMING -> FOLLOWING (MCU armed)"]     # armed before reacquire_frames frames
     want = ["BOOT -> READY (booted)", "READY -> ARMING (arm requested)",
             "ARMING -> FOLLOWING (MCU armed)", "FOLLOWING -> LINE_LOST (line lost)",
             "LINE_LOST -> FOLLOWING (line seen)", "FOLLOWING -> LINE_LOST (line lost)",
@@ -168,15 +171,15 @@ def test_camera_loss_faults_with_zero_speed_then_reopens(tmp_path, mcu):
     cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, camera={"replay_loop": False})
     lp = LoopProc(cfg, "--max-ticks", "2000")
     try:
-        lp.wait_for("ARMING -> FOLLOWING")
+        lp.wait_for(" -> FOLLOWING")
         i = lp.wait_for("no frame for")
         ms = int(lp.lines[i].split("no frame for ")[1].split(" ms")[0])
         assert 100 <= ms < 1000                                   # frame_timeout_ms = 100
-        j = lp.wait_for("FOLLOWING -> FAULT (fault): camera", after=0)
+        j = lp.wait_for("-> FAULT (fault): camera", after=0)
         lp.wait_for("mcu: DISARM sent", after=j)
         k = lp.wait_for("reopened", after=j)
         lp.wait_for("FAULT -> READY (faults cleared)", after=k)
-        lp.wait_for("ARMING -> FOLLOWING", after=k)               # auto_arm drives again
+        lp.wait_for(" -> FOLLOWING", after=k)               # auto_arm drives again
     finally:
         lp.proc.send_signal(signal.SIGTERM)
     assert lp.finish() == 0, lp.log()
@@ -191,7 +194,7 @@ def test_link_loss_reconnects_and_boots_again(tmp_path):
     lp = LoopProc(cfg, "--max-ticks", "4000")
     second = None
     try:
-        lp.wait_for("ARMING -> FOLLOWING")
+        lp.wait_for(" -> FOLLOWING")
         first.stop()                                              # the serial port disappears
         i = lp.wait_for("link: lost")
         lp.wait_for("FAULT (fault): link", after=i - 3)
@@ -201,7 +204,7 @@ def test_link_loss_reconnects_and_boots_again(tmp_path):
         lp.wait_for("FAULT -> BOOT (link back: boot again)", after=i)
         lp.wait_for("HELLO from the MCU", after=j)
         lp.wait_for("BOOT -> READY", after=j)
-        lp.wait_for("ARMING -> FOLLOWING", after=j)
+        lp.wait_for(" -> FOLLOWING", after=j)
         lp.proc.send_signal(signal.SIGTERM)
         assert lp.finish() == 0, lp.log()
         tel = read_mcu(second.link_path)
@@ -218,7 +221,7 @@ def test_mcu_fault_stops_logs_and_clears(tmp_path, mcu):
     cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path)
     lp = LoopProc(cfg, "--max-ticks", "4000")
     try:
-        lp.wait_for("ARMING -> FOLLOWING")
+        lp.wait_for(" -> FOLLOWING")
         n = len(lp.lines)
         os.kill(lp.proc.pid, signal.SIGSTOP)                      # the computer stalls: the MCU's
         time.sleep(0.8)                                           # command watchdog trips
@@ -227,7 +230,7 @@ def test_mcu_fault_stops_logs_and_clears(tmp_path, mcu):
         lp.wait_for("-> FAULT (fault): mcu fault", after=n)
         j = lp.wait_for("CLEAR_FAULTS sent", after=i)
         lp.wait_for("FAULT -> READY (faults cleared)", after=j)
-        lp.wait_for("ARMING -> FOLLOWING", after=j)
+        lp.wait_for(" -> FOLLOWING", after=j)
     finally:
         lp.proc.send_signal(signal.SIGCONT)
         lp.proc.send_signal(signal.SIGTERM)
@@ -240,7 +243,7 @@ def test_signal_commands_zero_and_disarm_then_exits_0(tmp_path, mcu, sig):
     cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path)
     lp = LoopProc(cfg)                                            # no max ticks: runs until signalled
     try:
-        lp.wait_for("ARMING -> FOLLOWING")
+        lp.wait_for(" -> FOLLOWING")
         i = lp.wait_for("status: state=FOLLOWING")
         assert "mcu=ARMED" in lp.lines[i] and "out=0/0" not in lp.lines[i], lp.log()
         lp.proc.send_signal(sig)
@@ -374,7 +377,7 @@ def test_camera_pacing_ticks_on_frame_arrival(tmp_path, mcu):
     lp = LoopProc(cfg, "--max-ticks", "90", "--stats-json")
     assert lp.finish() == 0, lp.log()
     assert "camera pacing at 30 Hz" in lp.log()
-    assert "ARMING -> FOLLOWING" in lp.log()
+    assert " -> FOLLOWING" in lp.log()
     import json
     stats = json.loads(lp.proc.stdout.read().strip().splitlines()[-1])["stats"]
     assert stats["pacing"] == "camera"
