@@ -11,7 +11,7 @@ import sys
 from dataclasses import dataclass, field
 
 from tests.hil_sim.boot_link import BootLink
-from tests.hil_sim.flash_model import FLASH_BASE, ChipMemory
+from tests.hil_sim.flash_model import ChipMemory
 
 ACK, NACK = 0x79, 0x1F
 SYNC = 0x7F
@@ -221,5 +221,3 @@ class RomBootloader:
             return
         self._ack()
 
-
-__all__ = ["RomBootloader", "RomOptions", "GoRequest", "FLASH_BASE"]

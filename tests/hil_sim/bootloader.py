@@ -17,7 +17,7 @@ from pathlib import Path
 
 from tests.hil_sim.boot_link import BootLink
 from tests.hil_sim.boot_rom import RomBootloader, RomOptions
-from tests.hil_sim.flash_model import FLASH_BASE, ChipMemory
+from tests.hil_sim.flash_model import ChipMemory
 
 
 def _int(text: str) -> int:
@@ -117,10 +117,9 @@ def main(argv: list[str], command: str = "bootloader") -> int:
                 from tests.hil_sim.boot_app import run_app  # needs firmware.protocol only here
                 run_app(link, log=not args.quiet, armed=args.app_armed)
                 args.app_armed = False  # after a GO the new application boots DISARMED
-            go = rom.serve()
+            rom.serve()  # returns on GO
             _dump(memory, args.image_out)
             in_app = True  # the jump: the application runs until it is asked to go back
-            del go
     except _Stop:
         pass
     finally:
@@ -131,5 +130,3 @@ def main(argv: list[str], command: str = "bootloader") -> int:
         os.close(slave)
     return 0
 
-
-__all__ = ["main", "FLASH_BASE"]

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from tools.stm32boot import entry
 from tools.stm32boot.chip import STM32F405, Chip
-from tools.stm32boot.errors import ChipError, FlashError, ImageError, LinkError, VerifyError
+from tools.stm32boot.errors import (ChipError, FlashError, ImageError, LinkError, PortError,
+                                    VerifyError)
 from tools.stm32boot.image import load_image
 from tools.stm32boot.plan import Plan, make_plan
 from tools.stm32boot.port import Port
@@ -77,7 +78,7 @@ def _write(plan: Plan, session: Session, progress: Progress) -> None:
     for addr, data in plan.blocks:
         try:
             session.write_memory(addr, data)
-        except LinkError as exc:
+        except (LinkError, PortError) as exc:
             progress.finish()
             raise type(exc)("write stopped at 0x%08X after %d of %d bytes: %s"
                             % (addr, done, total, exc)) from exc
