@@ -623,12 +623,29 @@ def main(argv: list[str] | None = None, command: str = "run") -> int:
         log.error("config: %s", exc)
         return 2
     loop = VehicleLoop(cfg)
+    gcs = None
+    if cfg.gcs.enabled:                      # the ground-station link thread (docs/gcs.md)
+        from firmware.gcs import GcsError, GcsLink
+        from firmware.gcs.loop_port import LoopPort
+        try:                                 # settings checked before any device is opened
+            gcs = GcsLink(cfg, LoopPort(loop), overlay=args.overlay)
+        except GcsError as exc:
+            log.error("config: %s", exc)
+            return 2
     try:
         loop.start()
     except (FatalError, CameraError, LinkError, ControllerError, ValueError, OSError) as exc:
         log.error("start: %s", exc)
         loop.shutdown("start failed")
         return 1
+
+    if gcs is not None:
+        try:
+            gcs.start()
+        except GcsError as exc:
+            log.error("start: %s", exc)
+            loop.shutdown("start failed")
+            return 1
 
     def on_signal(signum, frame) -> None:
         loop.request_stop()
@@ -652,6 +669,8 @@ def main(argv: list[str] | None = None, command: str = "run") -> int:
         log.error("sim: %s", exc)
         reason, rc = "simulator gone", 1
     finally:
+        if gcs is not None:
+            gcs.stop()
         loop.shutdown(reason)
     return rc
 

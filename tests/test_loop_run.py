@@ -382,3 +382,20 @@ def test_camera_pacing_ticks_on_frame_arrival(tmp_path, mcu):
     stats = json.loads(lp.proc.stdout.read().strip().splitlines()[-1])["stats"]
     assert stats["pacing"] == "camera"
     assert stats["frames"] >= 0.8 * 90                     # (nearly) every tick had a new frame
+
+
+def test_ground_station_link_is_started_when_enabled_and_bad_url_is_named(tmp_path, mcu):
+    frames = make_frames(tmp_path / "f", "L" * 10)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path)
+    ov = tmp_path / "bad.toml"
+    ov.write_text('[gcs]\nenabled = true\nurl = "udpin:127.0.0.1"\n')
+    r = subprocess.run([sys.executable, "-m", "firmware", "--config", str(cfg), "--overlay",
+                        str(ov), "--max-ticks", "5"], cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "[gcs] url" in lines[0] and "udpin:127.0.0.1" in lines[0], r.stderr
+    ov.write_text('[gcs]\nenabled = true\nurl = "udpin:127.0.0.1:0"\n')
+    lp = LoopProc(cfg, "--overlay", str(ov), "--max-ticks", "150")
+    assert lp.finish() == 0, lp.log()
+    assert " -> FOLLOWING" in lp.log()
