@@ -1,6 +1,7 @@
 """Image loaders (.bin/.elf/.hex), word alignment and the erase/write plan, without a chip."""
 from __future__ import annotations
 
+import shutil
 import struct
 from pathlib import Path
 
@@ -20,6 +21,8 @@ def _rec(rtype: int, offset: int, data: bytes) -> str:
 
 @pytest.fixture(scope="module")
 def elf(tmp_path_factory) -> Path:
+    if shutil.which("arm-none-eabi-gcc") is None:
+        pytest.skip("arm-none-eabi-gcc not installed (Debian gcc-arm-none-eabi; make deps)")
     return build_test_elf(tmp_path_factory.mktemp("elf"))
 
 

@@ -3,6 +3,7 @@ verify, GO, dry run, via-app entry, erase variants, chip id, read-back."""
 from __future__ import annotations
 
 import random
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -27,6 +28,8 @@ def _ok(result) -> str:
 
 @pytest.fixture(scope="module")
 def elf(tmp_path_factory) -> Path:
+    if shutil.which("arm-none-eabi-gcc") is None:
+        pytest.skip("arm-none-eabi-gcc not installed (Debian gcc-arm-none-eabi; make deps)")
     return build_test_elf(tmp_path_factory.mktemp("elf"))
 
 
