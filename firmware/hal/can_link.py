@@ -116,10 +116,14 @@ class CanLink(Link):
         except can.CanInterfaceNotImplementedError as exc:
             raise LinkError("[link] interface: python-can interface %r not available: %s"
                             % (self.interface, _reason(exc))) from exc
-        except ValueError as exc:
-            key = "bitrate" if "bitrate" in str(exc).lower() else "channel"
-            raise LinkError("[link] %s: %s (interface %s)" % (key, exc, self.interface)) from exc
-        except (can.CanError, OSError) as exc:
+        except (can.CanError, OSError, ValueError) as exc:
+            bad = exc if isinstance(exc, ValueError) else exc.__cause__
+            if isinstance(bad, ValueError):              # python-can refused a setting
+                if "bitrate" in str(bad).lower():
+                    raise LinkError("[link] bitrate: %d bit/s: %s (interface %s)"
+                                    % (self.bitrate, bad, self.interface)) from exc
+                raise LinkError("[link] channel: %r: %s (interface %s)"
+                                % (self.channel, bad, self.interface)) from exc
             raise LinkError("%s: %s" % (self.port, _reason(exc))) from exc
         self._bus = bus
         try:
@@ -136,7 +140,9 @@ class CanLink(Link):
             try:
                 bus.shutdown()
             except Exception:
-                pass
+                return                              # the port is gone: nothing was written
+            if self._slcan:
+                self.counters.tx_bytes += 2         # python-can closes the channel: C\r
 
     def _send(self, msg_type: int, seq: int, payload) -> int:
         dlc = M.CMD_DLC[msg_type]
