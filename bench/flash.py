@@ -43,6 +43,10 @@ def measure() -> dict[str, float]:
             if r.returncode:
                 raise RuntimeError("stm32flash failed: " + r.stderr.strip()[-300:])
 
+        # The floor: bytes that must cross the wire at 10 bits each (per 256-byte block: a WRITE
+        # of 2 + 5 + 258 bytes and its 3 ACKs, a READ of 2 + 5 + 2 bytes, 3 ACKs and 256 data).
+        blocks = SIZE // 256
+        figures["flash_64k_wire_floor_s"] = round(blocks * (265 + 3 + 9 + 3 + 256) * 10 / 115200, 3)
         with BootSim(work, "--timing", "--baud", "115200", "--quiet") as sim:
             figures["flash_64k_s"] = round(_timed(ours), 3)
             if shutil.which("stm32flash"):

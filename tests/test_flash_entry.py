@@ -102,9 +102,13 @@ def test_progress_bar_and_lines() -> None:
     lines = Progress("auto", plain)
     assert lines.mode == "lines"
     lines.start("verify", 2048)
-    lines.update(2048)
+    for done in range(256, 2049, 256):
+        lines.update(done)
     lines.finish()
-    assert plain.getvalue().startswith("verify: 2048 bytes in ") and "\r" not in plain.getvalue()
+    text = plain.getvalue().splitlines()
+    assert text[:3] == ["verify: 25% (512 of 2048 bytes)", "verify: 50% (1024 of 2048 bytes)",
+                        "verify: 75% (1536 of 2048 bytes)"]
+    assert text[3].startswith("verify: 2048 bytes in ") and len(text) == 4
 
     quiet = io.StringIO()
     q = Progress("quiet", quiet)

@@ -1,5 +1,6 @@
 """Progress for the user: a bar (bytes, percentage, throughput) on a terminal, plain lines when
-the output is a file or pipe, nothing but errors with --quiet."""
+the output is a file or pipe (one per quarter, so a long transfer in a log shows it is alive, and a
+summary), nothing but errors with --quiet."""
 from __future__ import annotations
 
 import sys
@@ -21,6 +22,7 @@ class Progress:
         self._done = 0
         self._t0 = 0.0
         self._drawn = 0.0
+        self._quarter = 0
 
     def info(self, text: str) -> None:
         if self.mode != "quiet":
@@ -29,6 +31,7 @@ class Progress:
     def start(self, label: str, total: int) -> None:
         self._label, self._total, self._done = label, total, 0
         self._t0 = self._drawn = time.monotonic()
+        self._quarter = 0
         if self.mode == "bar":
             self._draw()
 
@@ -36,6 +39,12 @@ class Progress:
         self._done = done
         if self.mode == "bar" and time.monotonic() - self._drawn >= REDRAW_S:
             self._draw()
+        elif self.mode == "lines" and self._total and done < self._total:
+            quarter = 4 * done // self._total
+            if quarter > self._quarter:
+                self._quarter = quarter
+                self.info("%s: %d%% (%d of %d bytes)" % (self._label, 100 * done // self._total,
+                                                          done, self._total))
 
     def finish(self) -> float:
         """End the phase; returns its duration in seconds."""
