@@ -68,7 +68,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.baud <= 0:
+        parser.error("--baud must be a positive number")
     opts = Options(port=args.port, firmware=args.firmware, baud=args.baud, parity=args.parity,
                    enter=args.enter, reset_map=args.reset_map, verify=args.verify, go=args.go,
                    erase=args.erase, dry_run=args.dry_run, base=args.base,

@@ -93,9 +93,16 @@ def main(argv: list[str], command: str = "bootloader") -> int:
     if args.image_in:
         try:
             memory.load_flash(Path(args.image_in).read_bytes())
-        except (OSError, ValueError) as exc:
+        except OSError as exc:
+            print("bootloader: error: --image-in %s: %s" % (args.image_in, exc.strerror or exc),
+                  file=sys.stderr)
+            return 2
+        except ValueError as exc:
             print("bootloader: error: --image-in %s: %s" % (args.image_in, exc), file=sys.stderr)
             return 2
+    if args.baud <= 0:
+        print("bootloader: error: --baud must be positive", file=sys.stderr)
+        return 2
     try:
         master, slave, name = _make_pty(args.pty_link)
     except OSError as exc:
