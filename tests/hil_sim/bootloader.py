@@ -131,6 +131,13 @@ def main(argv: list[str], command: str = "bootloader") -> int:
         pass
     finally:
         _dump(memory, args.image_out)
+        if not args.quiet:
+            names = {0x00: "GET", 0x01: "GET_VERSION", 0x02: "GET_ID", 0x11: "READ", 0x21: "GO",
+                     0x31: "WRITE", 0x43: "ERASE", 0x44: "EXTENDED_ERASE"}
+            print("bootloader: %d bytes received, %d sent, %d NACKs; commands: %s" % (
+                link.rx_count, link.tx_count, rom.stats.nacks,
+                ", ".join("%s %d" % (names.get(c, hex(c)), n) for c, n in sorted(rom.stats.commands.items()))),
+                file=sys.stderr, flush=True)
         if os.path.islink(args.pty_link) and os.readlink(args.pty_link) == name:
             os.unlink(args.pty_link)
         os.close(master)

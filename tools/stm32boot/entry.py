@@ -34,11 +34,14 @@ def app_frames() -> bytes:
 
 def enter_via_app(port: Port, session: Session, window: float) -> str:
     port.open()
-    # The ROM never talks unprompted; the application does (telemetry). Listening first keeps a
-    # telemetry byte that happens to be 0x79 from passing for an ACK.
-    chatter = port.read(1, 0.05)
-    if not chatter and session.try_sync(0.3):
-        return "bootloader already active"
+    # The ROM may already be running (a previous session); an awake ROM takes the first 0x7F as a
+    # command byte and answers only the second. An application shows itself by its chatter.
+    for _ in range(2):
+        state = session.probe()
+        if state == "rom":
+            return "bootloader already active"
+        if state == "chatter":
+            break
     deadline = time.monotonic() + window
     while True:
         port.write(app_frames())

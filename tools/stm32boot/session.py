@@ -59,17 +59,25 @@ class Session:
         self.retried = 0  # transient failures recovered from (reported by the CLI)
 
     # -- wake-up ---------------------------------------------------------------------------
+    def probe(self) -> str:
+        """One 0x7F: "rom" (ACK, or NACK when already awake: it took 0x7F 0x7F as a bad command),
+        "chatter" (bytes that are not the ROM's single-byte answer: an application talking), or
+        "silent" (nothing within 0.1 s)."""
+        self.port.flush_input()
+        self.port.write(bytes([SYNC]))
+        answer = self.port.read(1, 0.1)
+        if not answer:
+            return "silent"
+        # The ROM answers 0x7F with exactly one byte; more bytes behind it are an application's
+        # chatter, even when the first happens to be 0x79 or 0x1F.
+        extra = self.port.read(64, 0.0)
+        return "rom" if answer[0] in (ACK, NACK) and not extra else "chatter"
+
     def try_sync(self, window: float) -> bool:
-        """Send 0x7F until ACK (woken) or NACK (already awake: it took 0x7F 0x7F as a bad
-        command). Both mean the ROM is listening. False if nothing answered within `window`."""
+        """Probe until the ROM answers; False if it did not within `window` seconds."""
         deadline = time.monotonic() + window
         while True:
-            self.port.flush_input()
-            self.port.write(bytes([SYNC]))
-            answer = self.port.read(1, 0.1)
-            # The ROM answers 0x7F with exactly one byte; more bytes behind it are an
-            # application's chatter that happened to contain 0x79 or 0x1F.
-            if answer and answer[0] in (ACK, NACK) and not self.port.read(64, 0.0):
+            if self.probe() == "rom":
                 return True
             if time.monotonic() >= deadline:
                 return False
