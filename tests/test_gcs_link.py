@@ -169,3 +169,24 @@ def test_required_gcs_that_never_appears_triggers_the_failsafe_once(tmp_path):
         assert wait_until(lambda: vehicle.failsafes, timeout=5)
         time.sleep(1.0)
         assert [a for a, _ in vehicle.failsafes] == ["hold"]
+
+
+def test_link_makes_no_reference_cycles(rig):
+    """The loop disables the GC at READY, so the link's garbage must go by reference counting."""
+    import gc
+    link, vehicle, gcs = rig
+    gcs.connect()
+    gc.collect()
+    gc.disable()
+    try:
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            gcs.heartbeat()
+            gcs.m.mav.manual_control_send(1, 100, 0, 0, 0, 0)
+            gcs.m.mav.param_request_list_send(1, 1)
+            gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, 4)
+            gcs.drain(0.1)
+        assert link.stats()["rx_messages"] > 50
+        assert gc.collect() < 20          # a cycle per message would leave hundreds
+    finally:
+        gc.enable()
