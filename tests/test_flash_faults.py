@@ -80,3 +80,14 @@ def test_stall_mid_write_reports_how_far_it_got(tmp_path: Path, fw: Path) -> Non
     assert m, result.stderr
     assert int(m.group(1), 16) == 0x0800_0000 + 7 * 256 and int(m.group(2)) == 7 * 256
     assert "Traceback" not in result.stderr
+
+
+def test_readout_protected_chip_is_explained(tmp_path: Path, fw: Path) -> None:
+    with BootSim(tmp_path, "--readout-protected") as sim:
+        result = run_flash("--port", str(sim.link), *PTY, "--verify", str(fw))
+        flash = sim.stop()
+    assert result.returncode == 1
+    line = result.stderr.strip()
+    assert "\n" not in line and "EXTENDED_ERASE of sectors 0: NACK on the command byte" in line
+    assert "readout protection (RDP)" in line
+    assert flash == b"\xff" * len(flash)

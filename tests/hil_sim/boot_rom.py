@@ -31,6 +31,7 @@ class RomOptions:
     nack_write_block: int | None = None  # 0-based index among WRITE_MEMORY commands
     nack_write_repeat: int = 1          # how many consecutive WRITE commands from there are NACKed
     ignore_erase: bool = False          # erase commands ACK but erase nothing (a failing chip)
+    readout_protected: bool = False     # RDP level 1: READ, WRITE, GO and erase are refused
     log: bool = True
 
 
@@ -94,6 +95,9 @@ class RomBootloader:
                 self._nack()
                 continue
             handler = self._handlers.get(cmd)
+            if self.opt.readout_protected and cmd in (READ_MEMORY, WRITE_MEMORY, GO, ERASE,
+                                                      EXTENDED_ERASE):
+                handler = None  # AN3155: with readout protection active these commands NACK
             if handler is None:
                 self._nack()  # includes the protection commands: refused, flash unchanged
                 continue

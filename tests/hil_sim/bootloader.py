@@ -55,6 +55,8 @@ def _parser(command: str) -> argparse.ArgumentParser:
                     help="go silent for good after N bytes received from the host")
     ap.add_argument("--ignore-erase", action="store_true",
                     help="ACK erase commands without erasing (a worn-out chip; with --image-in)")
+    ap.add_argument("--readout-protected", action="store_true",
+                    help="RDP level 1: READ/WRITE/GO/erase are NACKed (GET and GET_ID still work)")
     ap.add_argument("--quiet", action="store_true", help="no log lines on stderr")
     return ap
 
@@ -113,7 +115,8 @@ def main(argv: list[str], command: str = "bootloader") -> int:
                     drop_at=set(args.drop_byte_at), stall_after=args.stall_after)
     rom = RomBootloader(link, memory, RomOptions(
         pid=args.pid, legacy_erase=args.legacy_erase, nack_write_block=args.nack_write_block,
-        nack_write_repeat=args.nack_repeat, ignore_erase=args.ignore_erase, log=not args.quiet))
+        nack_write_repeat=args.nack_repeat, ignore_erase=args.ignore_erase,
+        readout_protected=args.readout_protected, log=not args.quiet))
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
     print(name, flush=True)

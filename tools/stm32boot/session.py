@@ -148,7 +148,11 @@ class Session:
             except LinkError as exc:
                 attempt += 1
                 if attempt > self.retries:
-                    raise type(exc)("%s: %s (%d attempts)" % (what, exc, attempt)) from exc
+                    hint = ""
+                    if isinstance(exc, NackError) and "command byte" in str(exc):
+                        hint = ("; the chip refuses the command itself, as it does with readout "
+                                "protection (RDP) active (removing RDP mass-erases the chip)")
+                    raise type(exc)("%s: %s (%d attempts)%s" % (what, exc, attempt, hint)) from exc
                 if not self.resync():
                     raise BootTimeout("%s: %s, and the bootloader no longer answers" % (what, exc)) from exc
                 self.retried += 1
