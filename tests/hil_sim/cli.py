@@ -168,10 +168,8 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
         if clock != "lockstep":
             raise UsageError("--clock realtime: only lockstep is wired in so far (realtime needs QEMU "
                              "or a real board)")
-        if link != "uart":
-            raise UsageError("--link can: the host board's slcan channel is not there yet")
         rep, world = run_hil(course, cfg, controller, faults, mode=mode, gcs=gcs, seed=seed,
-                             progress=progress, workdir=workdir)
+                             progress=progress, workdir=workdir, link=link)
     rep["wall_s"] = round(time.monotonic() - t0, 3)
     return rep, world
 
@@ -307,14 +305,14 @@ class InprocComputer:
     """The vehicle computer inside the simulator, talking to the real MCU through firmware.hal.link:
     HELLO, the `[drive]` parameters, ARM, then setpoints from direct.Computer."""
 
-    def __init__(self, cfg, controller: str, port: Path, world) -> None:
+    def __init__(self, cfg, controller: str, port: Path, world, link: str = "uart") -> None:
         import dataclasses
         from firmware.hal.link import open_link
         from tests.hil_sim.direct import Computer
         self.computer = Computer(cfg, controller)
         self.cfg = cfg
         self.world = world
-        link_cfg = dataclasses.replace(cfg.link, kind="serial", port=str(port))
+        link_cfg = dataclasses.replace(cfg.link, **link_keys(link, port))
         self.link = open_link(link_cfg, clock_ns=lambda: world.t_us * 1000)
         self.phase = "hello"
         self.next_us = 0
@@ -386,7 +384,8 @@ class LoopProcess:
     """The real vehicle program (`python -m firmware`) with the sim camera and clock; ticks, frames and
     virtual time go through the sim bridge, its setpoints through the link proxy to the MCU."""
 
-    def __init__(self, cfg, controller: str, port: Path, workdir: Path, world, gcs: str | None) -> None:
+    def __init__(self, cfg, controller: str, port: Path, workdir: Path, world, gcs: str | None,
+                 link: str = "uart") -> None:
         import os
         import subprocess
         from firmware.hal.sim_shm import SimBridge
@@ -398,7 +397,7 @@ class LoopProcess:
             "camera": {"backend": "sim", "device": str(self.shm_path)},
             "loop": {"clock": "sim", "auto_arm": True, "controller": controller,
                      "speed_m_s": cfg.loop.speed_m_s},
-            "link": {"kind": "serial", "port": str(port)},
+            "link": link_keys(link, port),
             "vision": {"track": cfg.vision.track, "detect": list(cfg.vision.detect)},
         }
         if gcs:
@@ -515,8 +514,16 @@ class LoopProcess:
         self._log.close()
 
 
+def link_keys(link: str, port) -> dict:
+    """`[link]` keys for the computer's side: the UART, or CAN through python-can's slcan backend
+    (the proxy forwards the slcan ASCII bytes between the computer's pty and the MCU's slcan pty)."""
+    if link == "can":
+        return {"kind": "can", "interface": "slcan", "channel": str(port)}
+    return {"kind": "serial", "port": str(port)}
+
+
 def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = None, seed: int = 1,
-            progress=None, workdir: Path | None = None) -> tuple[dict, object]:
+            progress=None, workdir: Path | None = None, link: str = "uart") -> tuple[dict, object]:
     """Drive the course with the real MCU host build in lockstep; `mode` = process | inproc."""
     import tempfile
     from tests.hil_sim.direct import PROCESSING_US
@@ -533,16 +540,16 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
         tmp = tempfile.TemporaryDirectory(prefix="ains-hil-")
         workdir = Path(tmp.name)
     world = World(course, cfg, faults, seed=seed, camera=controller != "ir")
-    mcu = HostMcu(workdir, clock="lockstep", drive=cfg.drive.type)
+    mcu = HostMcu(workdir, clock="lockstep", drive=cfg.drive.type, can=link == "can")
     proxy = computer = None
     try:
         mcu.start()
-        proxy = LinkProxy(mcu.link_path, workdir, faults, seed,
+        proxy = LinkProxy(mcu.can_path if link == "can" else mcu.link_path, workdir, faults, seed,
                           delay_us=PROCESSING_US if mode == "process" else 0)
         if mode == "process":
-            computer = LoopProcess(cfg, controller, proxy.path, workdir, world, gcs)
+            computer = LoopProcess(cfg, controller, proxy.path, workdir, world, gcs, link=link)
         else:
-            computer = InprocComputer(cfg, controller, proxy.path, world)
+            computer = InprocComputer(cfg, controller, proxy.path, world, link=link)
         battery = world.vehicle.plant.battery_mv
         out = mcu.step(0, 0, 0, battery, 0)
         state, faults_seen = out.state, out.faults
@@ -568,7 +575,7 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
             reason = world.finished()
         world.recorder.end_reason = reason
         extra = {"mode": mode, "controller": controller, "speed_m_s": cfg.loop.speed_m_s,
-                 "mcu": "host-lockstep", "mcu_faults": int(out.faults), "mcu_faults_seen": int(faults_seen),
+                 "mcu": "host-lockstep", "link": link, "mcu_faults": int(out.faults), "mcu_faults_seen": int(faults_seen),
                  "mcu_state": int(out.state), "link_bytes_to_mcu": proxy.to_mcu,
                  "mcu_stopping_after_fault_s": (round(stop_us * 1e-6 - world.first_fault_s, 4)
                                                 if stop_us is not None and world.first_fault_s is not None
