@@ -77,6 +77,9 @@ class AinsController(Controller):
         far_r = -1.0
         far_x = far_y = math.nan
         k_max = 0.0
+        near_r = math.inf
+        # Least-squares sums for the fit y = a + b x + c x^2 of the line in the predicted frame.
+        s0 = sx = sx2 = sx3 = sx4 = sy = sxy = sx2y = 0.0
         for i in range(pts.shape[0]):
             x = pts[i, 0]
             if x != x:
@@ -87,6 +90,17 @@ class AinsController(Controller):
             r = math.hypot(x, y)
             if r < 0.02:
                 continue
+            x2 = x * x
+            s0 += 1.0
+            sx += x
+            sx2 += x2
+            sx3 += x2 * x
+            sx4 += x2 * x2
+            sy += y
+            sxy += x * y
+            sx2y += x2 * y
+            if r < near_r:
+                near_r = r
             k_i = 2.0 * y / (r * r)
             if abs(k_i) > k_max:
                 k_max = abs(k_i)
@@ -101,6 +115,18 @@ class AinsController(Controller):
             prev_x, prev_y, prev_r = x, y, r
         if far_r < 0.0:
             return
+        if look < near_r and s0 >= 3.0:
+            # The lookahead is nearer than the camera sees: extrapolate the fitted line back to it.
+            # (Short lookahead = little corner cutting at curve changes; the fit keeps it smooth.)
+            fit = _quadratic(s0, sx, sx2, sx3, sx4, sy, sxy, sx2y)
+            if fit is not None:
+                a, b, c = fit
+                gx = look
+                for _ in range(3):
+                    gy = a + b * gx + c * gx * gx
+                    q = look * look - gy * gy
+                    gx = math.sqrt(q) if q > 0.0 else 0.0
+                gy = a + b * gx + c * gx * gx
         if gx != gx:                          # the line ends before the lookahead: aim at its far end
             gx, gy = far_x, far_y
         d2 = gx * gx + gy * gy
@@ -120,6 +146,17 @@ class AinsController(Controller):
         self._vcap = cap
         self.curvature_1pm = kappa
         self.speed_m_s = cap
+
+
+def _quadratic(s0, sx, sx2, sx3, sx4, sy, sxy, sx2y):
+    """(a, b, c) of the least-squares y = a + b x + c x^2 from the sums (Cramer's rule), or None."""
+    det = s0 * (sx2 * sx4 - sx3 * sx3) - sx * (sx * sx4 - sx3 * sx2) + sx2 * (sx * sx3 - sx2 * sx2)
+    if abs(det) < 1e-18:
+        return None
+    a = (sy * (sx2 * sx4 - sx3 * sx3) - sx * (sxy * sx4 - sx3 * sx2y) + sx2 * (sxy * sx3 - sx2 * sx2y)) / det
+    b = (s0 * (sxy * sx4 - sx3 * sx2y) - sy * (sx * sx4 - sx3 * sx2) + sx2 * (sx * sx2y - sxy * sx2)) / det
+    c = (s0 * (sx2 * sx2y - sxy * sx3) - sx * (sx * sx2y - sxy * sx2) + sy * (sx * sx3 - sx2 * sx2)) / det
+    return a, b, c
 
 
 CONTROLLER = AinsController

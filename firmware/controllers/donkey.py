@@ -15,10 +15,11 @@ from firmware.controllers import Controller
 from firmware.vision.colors import hsv_ranges
 
 MIN_COLUMN_PX = 3               # a column needs this many line pixels in the band to count
+TIE_FRACTION = 0.95             # columns this close to the strongest count as equally strong
 
 
 class DonkeyController(Controller):
-    __slots__ = ("_r0", "_r1", "_ranges", "_hsv", "_mask", "_mask2", "_cols", "_half", "_kp", "_ki",
+    __slots__ = ("_r0", "_r1", "_ranges", "_hsv", "_mask", "_mask2", "_cols", "_ties", "_index", "_half", "_kp", "_ki",
                  "_kd", "_speed", "_integ", "_prev_err", "_t_last", "seen", "error")
     name = "donkey"
 
@@ -35,6 +36,8 @@ class DonkeyController(Controller):
         self._mask = np.zeros((rows, w), np.uint8)
         self._mask2 = np.zeros((rows, w), np.uint8)
         self._cols = np.zeros((1, w), np.float32)
+        self._ties = np.zeros((1, w), np.float32)
+        self._index = np.arange(w, dtype=np.float32)
         self._half = 0.5 * w
         c = cfg.control
         self._kp, self._ki, self._kd = c.donkey_kp, c.donkey_ki, c.donkey_kd
@@ -61,10 +64,14 @@ class DonkeyController(Controller):
             cv2.inRange(self._hsv, lo, hi, dst=self._mask2)
             cv2.bitwise_or(self._mask, self._mask2, dst=self._mask)
         cv2.reduce(self._mask, 0, cv2.REDUCE_SUM, dst=self._cols, dtype=cv2.CV_32F)
-        col = int(np.argmax(self._cols))
-        self.seen = self._cols[0, col] >= 255.0 * MIN_COLUMN_PX
+        _, top, _, _ = cv2.minMaxLoc(self._cols)
+        self.seen = top >= 255.0 * MIN_COLUMN_PX
         if not self.seen:
             return
+        # A tape wider than one column fills many columns equally: take the middle of the strongest
+        # ones (argmax alone would pick the tape's left edge, a constant half-tape-width bias).
+        cv2.threshold(self._cols, TIE_FRACTION * top, 1.0, cv2.THRESH_BINARY, dst=self._ties)
+        col = float(np.dot(self._ties[0], self._index)) / float(self._ties.sum())
         err = (col - self._half) / self._half          # + = line to the right
         dt = (t_ns - self._t_last) * 1e-9 if self._t_last >= 0 else 0.0
         self._t_last = t_ns

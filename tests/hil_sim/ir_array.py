@@ -21,8 +21,8 @@ FORWARD_M = 0.07               # array ahead of the reference point (axle centre
 SPOT_M = 0.006                 # radius of one sensor's field of view on the floor
 NOISE = 0.03                   # reading noise (fraction of full scale)
 THRESHOLD = 0.15               # a reading above this counts as "sees tape"
-KP = 40.0                      # curvature (1/m) per metre of line offset
-KD = 0.9                       # curvature per (m/s) of offset change
+KP = 200.0                     # curvature (1/m) per metre of line offset (tuned: docs/hil.md)
+KD = 5.0                       # curvature per (m/s) of offset change
 KI = 0.0
 SEARCH_CURVATURE = 6.0         # 1/m while searching for a lost line
 
