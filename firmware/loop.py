@@ -691,8 +691,9 @@ def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
     frame_bytes = loop.frame.nbytes
     fnmatch.fnmatch(tracemalloc.__file__, tracemalloc.__file__)   # compile the filter's regex
     tracemalloc.start(4)                                         # before tracing: not ours
-    loop.run(min(2000, measured))
     ignore = [tracemalloc.Filter(False, tracemalloc.__file__)]
+    tracemalloc.take_snapshot().filter_traces(ignore)            # warms isinstance caches: not ours
+    loop.run(min(2000, measured))
     snap0 = tracemalloc.take_snapshot().filter_traces(ignore)
     base, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()

@@ -17,8 +17,6 @@ import time
 from array import array
 from typing import Callable
 
-import numpy as np
-
 _now = time.monotonic_ns
 _cpu = time.thread_time_ns
 
@@ -51,16 +49,28 @@ class Histogram:
     def percentile_ns(self, q: float) -> int:
         """The upper edge of the bin holding the q-th percentile (0 when empty).
 
-        numpy over the bins' buffer: ~20 µs, so the status task and the ground-station thread
-        (which reads it too) never hold the GIL for long."""
+        Walks the bins only up to the largest value seen (a few hundred bins in normal running),
+        in plain Python: no temporaries that outlive the call (numpy's cumsum kept ~1.5 kB of
+        caches, which the allocation check would have to excuse)."""
         count = self.count
         if not count:
             return 0
-        cum = np.cumsum(np.frombuffer(self.bins, dtype=np.int64))
-        i = int(np.searchsorted(cum, max(q / 100.0 * count, 1.0)))
+        want = q / 100.0 * count
+        top = self.max_ns // self.bin_ns
+        if top >= self.n_bins:
+            top = self.n_bins - 1
+        bins = self.bins
+        seen = 0
+        i = 0
+        while i <= top:
+            seen += bins[i]
+            if seen >= want and seen:
+                break
+            i += 1
         if i >= self.n_bins - 1:
             return self.max_ns
-        return min((i + 1) * self.bin_ns, self.max_ns)
+        edge = (i + 1) * self.bin_ns
+        return edge if edge < self.max_ns else self.max_ns
 
     def reset(self) -> None:
         for i in range(self.n_bins):
