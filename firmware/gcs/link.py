@@ -31,6 +31,7 @@ mav = mavutil.mavlink
 S = 1_000_000_000                    # ns per second
 POLL_S = 0.02                        # longest wait for input: housekeeping runs at least at 50 Hz
 SNAPSHOT_MIN_NS = 10_000_000         # read the loop's snapshot at most every 10 ms
+MAX_RESYNC = 4                       # rescans after a bad frame per read (see _parse)
 MAX_DATAGRAMS = 64                   # per wake-up, so a flood cannot starve the telemetry schedule
 NOTICE_PERIOD_NS = 5 * S             # repeated warnings (unsigned frames) at most this often
 STATUSTEXT_LEN = 50
@@ -189,12 +190,22 @@ class GcsLink:
         """Whole messages in `data`; BAD_DATA and parser exceptions are counted, never raised."""
         m_ = self._conn.mav
         out: list[Any] = []
+        resyncs = 0
         try:
             m = m_.parse_char(data)
             while m is not None:
                 if m.get_type() == "BAD_DATA":
-                    if "signature" not in str(getattr(m, "reason", "")):   # those the guard counts
+                    reason = str(getattr(m, "reason", ""))
+                    if "signature" not in reason:                # those the guard counts
                         self.counters["rx_bad_data"] += 1
+                        if reason != "Bad prefix" and len(m.data) > 1 and resyncs < MAX_RESYNC:
+                            # a false start byte took the next bytes as its frame: scan again
+                            # from the byte after it, so a real frame behind noise is not lost
+                            # (bounded, so a stream of 0xFD costs a few extra parses, not one per byte)
+                            resyncs += 1
+                            m_.buf = bytearray(m.data[1:]) + m_.buf[m_.buf_index:]
+                            m_.buf_index = 0
+                            m_.expected_length = mav.HEADER_LEN_V1 + 2
                 else:
                     out.append(m)
                 m = m_.parse_char(b"")
