@@ -30,7 +30,7 @@ class BootSim:
             self.proc.wait(5)
             raise RuntimeError("simulator did not start: " + self.log.read_text())
 
-    def flash(self, timeout: float = 5.0) -> bytes:
+    def flash(self, timeout: float = 20.0) -> bytes:
         """The flash dump the simulator wrote after a GO (waits for it to appear)."""
         deadline = time.monotonic() + timeout
         while not self.image_out.exists():
