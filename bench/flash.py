@@ -23,8 +23,8 @@ def _timed(fn) -> float:
     return time.monotonic() - t0
 
 
-def measure() -> dict[str, float]:
-    figures: dict[str, float] = {}
+def measure() -> dict[str, float | str]:
+    figures: dict[str, float | str] = {}
     with tempfile.TemporaryDirectory(prefix="bench_flash_") as tmp:
         work = Path(tmp)
         img = work / "img64k.bin"
@@ -53,6 +53,8 @@ def measure() -> dict[str, float]:
                 figures["flash_64k_stm32flash_s"] = round(_timed(theirs), 3)
                 figures["flash_speed_ratio"] = round(
                     figures["flash_64k_stm32flash_s"] / figures["flash_64k_s"], 3)
+            else:  # a missing figure is never silent
+                figures["flash_stm32flash_error"] = "stm32flash not installed (Debian package stm32flash)"
             flash = sim.stop()
         if flash[:SIZE] != img.read_bytes():
             raise RuntimeError("flash content differs from the image after the bench")
