@@ -12,6 +12,17 @@
  * Once a PLANT_IN has arrived, QEMU_PLANT_TIMEOUT_MS without one latches PLANT_LOST (outputs zero):
  * the guest cannot see the simulator's socket close, so silence stands for it.
  *
+ * Encoder counts: a real encoder counter moves continuously, but PLANT_IN records arrive every few
+ * ms with jitter (QEMU hands the guest ~15 kB/s), which would turn the core's 20 ms speed window into
+ * noise. When PLANT_IN carries the simulator's sample time (time_us, realtime: its monotonic clock in
+ * us; 0 = not given), the counts are read as at the current time: the last record's counts plus the
+ * rate between the last two records times the age of the sample, for at most
+ * QEMU_PLANT_EXTRAP_MAX_US (a simulator stalled longer than that shows as a wheel standing still). The age uses the smallest (arrival - sample time) seen as the clock
+ * offset, so the delivery's varying delay cancels (both clocks are the host's monotonic clock under
+ * QEMU: the offset is constant; it relaxes upward by 1 us per record to follow a change). "Current"
+ * is the tick's own time (tick k at k ms): when the host delays the guest and ticks run late back
+ * to back, each still reads the counts of its millisecond, as a chip's hardware counter would have.
+ *
  * QEMU's USART sends a byte at once on a DR write and raises no TXE interrupt: TX is polled. RX is
  * by interrupt into a ring (QEMU hands over the next byte only after DR was read: no overruns). */
 #include <stdbool.h>
@@ -55,6 +66,13 @@ static struct {
     int16_t out_a;
     int16_t out_b;
     uint64_t out_time_us;
+    float rate_a;                   /* ticks per us between the last two records (0: unknown) */
+    float rate_b;
+    uint64_t t_sim_us;              /* the last record's sample time (simulator clock) */
+    int64_t offset_us;              /* min (arrival - sample time): the clocks' offset + least delay */
+    bool offset_known;
+    uint64_t tick_us;               /* the nominal time of the control tick being run */
+    uint64_t extrap_us;             /* how far past arrival to extrapolate */
     bool seen;                      /* a valid PLANT_IN has arrived */
     bool lost;                      /* PLANT_LOST raised for the current silence */
     uint32_t last_in_ms;
@@ -181,13 +199,36 @@ static void frame_done(void)
         pl.bad++;
         return;
     }
-    pl.enc_a = (int32_t)proto_get_u32(&rec[4]);
-    pl.enc_b = (int32_t)proto_get_u32(&rec[8]);
-    pl.battery_mv = proto_get_u16(&rec[12]);
+    int32_t a = (int32_t)proto_get_u32(&rec[4]);
+    int32_t b = (int32_t)proto_get_u32(&rec[8]);
+    uint64_t t = (uint64_t)proto_get_u32(&rec[16]) | ((uint64_t)proto_get_u32(&rec[20]) << 32);
     pl.frames_in++;
+    pl.last_in_ms = hal_millis();
+    if (pl.seen && t != 0u && t == pl.t_sim_us) {
+        return; /* a keepalive repeat of the last record: nothing new to learn from it */
+    }
+    uint64_t gap = t - pl.t_sim_us;
+    if (pl.seen && t != 0u && pl.t_sim_us != 0u && t > pl.t_sim_us && gap < 100000u) {
+        pl.rate_a = (float)(int32_t)((uint32_t)a - (uint32_t)pl.enc_a) / (float)gap;
+        pl.rate_b = (float)(int32_t)((uint32_t)b - (uint32_t)pl.enc_b) / (float)gap;
+        pl.extrap_us = QEMU_PLANT_EXTRAP_MAX_US; /* covers a simulator that stalls a few ms */
+    } else {
+        pl.rate_a = pl.rate_b = 0.0f;
+        pl.extrap_us = 0u;
+    }
+    pl.t_sim_us = t;
+    int64_t off = (int64_t)(hal_micros() - t);
+    if (!pl.offset_known || off < pl.offset_us) {
+        pl.offset_us = off;
+        pl.offset_known = true;
+    } else {
+        pl.offset_us++;
+    }
+    pl.enc_a = a;
+    pl.enc_b = b;
+    pl.battery_mv = proto_get_u16(&rec[12]);
     pl.seen = true;
     pl.lost = false;
-    pl.last_in_ms = hal_millis();
 }
 
 void qemu_plant_poll(void)
@@ -241,8 +282,16 @@ void qemu_plant_send(void)
 
 void qemu_plant_encoders(int32_t *enc_a, int32_t *enc_b)
 {
-    *enc_a = pl.enc_a;
-    *enc_b = pl.enc_b;
+    int64_t lim = (int64_t)pl.extrap_us;
+    int64_t age = (int64_t)(pl.tick_us - pl.t_sim_us) - pl.offset_us;  /* us since the sample */
+    age = age > lim ? lim : (age < -lim ? -lim : age);                   /* < 0: a late tick */
+    *enc_a = (int32_t)((uint32_t)pl.enc_a + (uint32_t)(int32_t)(pl.rate_a * (float)age));
+    *enc_b = (int32_t)((uint32_t)pl.enc_b + (uint32_t)(int32_t)(pl.rate_b * (float)age));
+}
+
+void qemu_plant_tick(uint32_t tick_ms)
+{
+    pl.tick_us = (uint64_t)tick_ms * 1000u; /* wraps after 49 days, as the tick counter does */
 }
 
 uint16_t qemu_plant_battery_mv(void) { return pl.battery_mv; }

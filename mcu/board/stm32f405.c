@@ -409,6 +409,9 @@ int main(void)
         mc_poll();
         if (ms_ticks != done) {
             done++;            /* one tick per SysTick; a late loop catches up tick by tick */
+#ifdef BOARD_QEMU
+            qemu_plant_tick(done);
+#endif
             mc_tick();
 #ifdef BOARD_QEMU
             qemu_plant_send();
