@@ -57,3 +57,14 @@ def test_ackermann_servo_and_esc():
     assert v.steer_deg == pytest.approx(drv.max_steer_deg / 2)
     assert v.yaw_rate == pytest.approx(v.speed * math.tan(math.radians(v.steer_deg)) / drv.wheel_base_m)
     assert v.speed > 0 and v.encoders()[0] == v.encoders()[1]
+
+
+def test_ackermann_vehicle_completes_the_small_course_in_direct_mode():
+    from tests.hil_sim.course import load_course
+    from tests.hil_sim.direct import run_direct
+    from tests.hil_sim.faults import parse_faults
+    cfg = replace(replace(CFG, "drive", type="ackermann"), "loop", speed_m_s=1.0)
+    rep, world = run_direct(load_course("small.json"), cfg, "ains", parse_faults(""))
+    assert rep["completed"] and rep["line_lost_events"] == 0 and rep["rms_cte_m"] < 0.01
+    assert 0.9 < rep["mean_speed_m_s"] < 1.15          # the ESC runs open loop
+    assert world.vehicle.ackermann

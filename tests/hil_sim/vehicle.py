@@ -38,6 +38,9 @@ class Vehicle:
                  plant: PlantParams = PlantParams(), seed: int = 1) -> None:
         self.drive, self.plant = drive, plant
         self.ackermann = drive.type == "ackermann"
+        # The MCU drives an ESC open loop (pulse = speed / max_speed): an ESC calibrated to the
+        # vehicle's top speed. Differential drive closes the loop on the encoders instead.
+        self._free = drive.max_speed_m_s if self.ackermann else plant.free_speed_m_s
         self.x, self.y, self.heading = pose
         self.wheel = np.zeros(2)        # wheel rim speeds, m/s (Ackermann: both = drive wheel)
         self.travel = np.zeros(2)       # wheel rotation as distance, m (what the encoders see)
@@ -62,7 +65,7 @@ class Vehicle:
         mag = abs(duty) - p.static_deadband
         if mag <= 0.0:
             return 0.0
-        return math.copysign(mag / (1.0 - p.static_deadband) * p.free_speed_m_s, duty)
+        return math.copysign(mag / (1.0 - p.static_deadband) * self._free, duty)
 
     def _servo_target_deg(self, us: float) -> float:
         d = self.drive
