@@ -17,6 +17,7 @@ def host_build():
 
 
 def run(tmp_path, spec="", controller="ains", speed=1.0, vehicle="process", course="small.json"):
+    tmp_path.mkdir(parents=True, exist_ok=True)
     return run_once(load_course(course), CFG, controller, speed, parse_faults(spec), vehicle=vehicle,
                     workdir=tmp_path)[0]
 
@@ -55,3 +56,10 @@ def test_ir_baseline_through_the_real_mcu(tmp_path):
     rep = run(tmp_path, controller="ir", vehicle="inproc")
     assert rep["mode"] == "inproc" and rep["completed"], rep
     assert rep["mcu_faults"] == 0
+
+
+def test_process_runs_are_repeatable(tmp_path):
+    a = run(tmp_path / "a", speed=1.5)
+    b = run(tmp_path / "b", speed=1.5)
+    a.pop("wall_s"), b.pop("wall_s")
+    assert a == b

@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from firmware.config import ConfigError, load_config, replace
+from firmware.hal.sim_shm import SimBridgeError
 from tests.hil_sim.course import CourseError, load_course
 from tests.hil_sim.direct import CONTROLLERS, course_config, run_direct
 from tests.hil_sim.faults import FaultSpecError, parse_faults
@@ -157,10 +158,17 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
                          f"([drive] max_speed_m_s)")
     cfg = replace(cfg, "loop", speed_m_s=speed)
     cfg = course_config(cfg, course)
-    mode = pick_vehicle(vehicle, controller)
+    mode = pick_vehicle("inproc" if mcu == "qemu" and vehicle == "auto" else vehicle, controller)
     t0 = time.monotonic()
     if mode == "direct":
         rep, world = run_direct(course, cfg, controller, faults, seed=seed, progress=progress)
+    elif mcu == "qemu":                  # tier 2: the STM32 image in QEMU, realtime (tests/hil_sim/realtime.py)
+        if mode != "inproc":
+            raise UsageError("--mcu qemu: the realtime tier runs the vehicle computer in process "
+                             "(--vehicle inproc)")
+        from tests.hil_sim.realtime import run_hil_qemu
+        rep, world = run_hil_qemu(course, cfg, controller, faults, seed=seed, progress=progress,
+                                  workdir=workdir, link=link)
     else:
         if mcu != "host":
             raise UsageError(f"--mcu {mcu}: only the host build is wired into the simulator so far "
@@ -623,6 +631,10 @@ def cmd_run(argv: list[str]) -> int:
         prog.done()
         print("hil_sim run: interrupted", file=sys.stderr)
         return 130
+    except (RuntimeError, OSError, SimBridgeError) as exc:   # the vehicle program, the MCU or a pty failed
+        prog.done()
+        print(f"hil_sim run: the run failed: {exc}", file=sys.stderr)
+        return 1
     prog.done()
     print(summary(rep))
     if args.report:
