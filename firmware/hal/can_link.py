@@ -156,9 +156,20 @@ class CanLink(Link):
     def _receive(self, handler) -> None:
         bus = self._bus
         asm = self.assembler
+        ser = getattr(bus, "serialPortOrig", None) if self._slcan else None
         for _ in range(MAX_FRAMES_PER_POLL):
-            msg = bus.recv(timeout=0)
+            try:
+                msg = bus.recv(timeout=0)
+            except (ValueError, IndexError):
+                # slcan: python-can could not parse a line (garbled by line noise or a cut-off
+                # record at open); the line is consumed, so count it and go on
+                self._rx_error(1)
+                continue
             if msg is None:
+                # slcan: recv() also returns None after consuming an adapter answer (the `z\r`
+                # acknowledging each frame we sent, `\r`, `\a`); frames may still be waiting
+                if ser is not None and ser.in_waiting:
+                    continue
                 break
             if msg.is_error_frame:
                 self.error_frames += 1

@@ -69,7 +69,7 @@ static struct {
 
 static volatile sig_atomic_t stop_requested;
 static volatile sig_atomic_t bus_off_requested;   /* SIGUSR1: simulate a CAN bus-off */
-#define SIM_BUS_OFF_MS 200u
+#define SIM_BUS_OFF_MS 500u   /* longer than the computer's default link_timeout_ms */
 
 static void die(const char *what)
 {

@@ -229,10 +229,10 @@ static void command(const char *l, size_t n)
             s.open = false;
             s.listen_only = false;
             s.overrun = false;
-            /* a closed adapter hears nothing: drop what the MCU sent and nobody read yet (a
-             * computer that died with the channel open left it there) */
-            s.out_len = 0;
-            (void)tcflush(s.slave_fd, TCIFLUSH);
+            /* a closed adapter hears nothing: drop the MCU's frames still queued here, but
+             * finish the record the pty already has the start of (never cut a line) */
+            char *end = memchr(s.out, '\r', s.out_len);
+            s.out_len = end != NULL ? (size_t)(end - s.out) + 1u : 0u;
             ok();
         } else {
             err();

@@ -1,0 +1,281 @@
+"""The host board's slcan adapter (mcu/board/host_slcan.c) and the CAN link's failure paths, on real ptys.
+
+The adapter is driven with raw Lawicel commands (pyserial) and with python-can's stock slcan backend
+through firmware/hal/can_link.py: bus-off (SIGUSR1 on the host board), the adapter going away while
+driving (the MCU's watchdog stops the motors, the link reconnects with backoff), and lockstep byte
+accounting (the link's tx_bytes is exactly what the MCU reads from the slcan pty).
+"""
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+import serial
+
+from firmware import can_map as M
+from firmware import protocol as P
+from firmware.config import load_config, replace
+from firmware.hal.link import open_link
+from tests.hil_sim import mcu_runner
+from tests.hil_sim.mcu_runner import HostMcu
+
+pytestmark = pytest.mark.timeout(120)
+CFG = load_config()
+
+
+@pytest.fixture(scope="module")
+def binary():
+    return mcu_runner.build("host")
+
+
+@pytest.fixture
+def mcu(tmp_path, binary):
+    with HostMcu(tmp_path, clock="realtime", plant=False, can=True, binary=binary) as m:
+        yield m
+
+
+def can_cfg(mcu: HostMcu, **changes):
+    changes.setdefault("reconnect_min_s", 0.05)
+    changes.setdefault("reconnect_max_s", 0.4)
+    return replace(CFG, "link", kind="can", interface="slcan", channel=mcu.can_path, **changes).link
+
+
+class Adapter:
+    """Raw Lawicel commands over the pty."""
+
+    def __init__(self, path: str) -> None:
+        self.ser = serial.Serial(path, 115200, timeout=0.5)
+        self.buf = b""
+
+    def cmd(self, text: str) -> bytes:
+        """Send one command; return its answer (up to and including \\r or \\a), frames skipped."""
+        self.ser.write(text.encode() + b"\r")
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            self.buf += self.ser.read(self.ser.in_waiting or 1)
+            while True:
+                cut = min((i for i in (self.buf.find(b"\r"), self.buf.find(b"\a")) if i >= 0), default=-1)
+                if cut < 0:
+                    break
+                item, self.buf = self.buf[:cut + 1], self.buf[cut + 1:]
+                if item[:1] != b"t":                 # frames from the MCU interleave with answers
+                    return item
+        raise AssertionError("no answer to %r" % text)
+
+    def frames(self, seconds: float) -> list[bytes]:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.buf += self.ser.read(self.ser.in_waiting or 1)
+        lines = self.buf.split(b"\r")
+        self.buf = lines.pop()
+        return [ln for ln in lines if ln.startswith(b"t")]
+
+    def close(self) -> None:
+        self.ser.close()
+
+
+def test_lawicel_commands(mcu):
+    a = Adapter(mcu.can_path)
+    try:
+        assert a.cmd("V") == b"V1013\r"
+        assert a.cmd("N") == b"NAINS\r"
+        assert a.cmd("F") == b"\a"                   # status needs an open channel
+        assert a.cmd("C") == b"\a"                   # already closed
+        assert a.cmd("O") == b"\a"                   # no bit rate yet
+        assert a.cmd("S9") == b"\a" and a.cmd("s4014") == b"\a" and a.cmd("Z1") == b"\a"
+        assert a.cmd("t0282") == b"\a"               # closed: nothing sent
+        assert a.frames(0.3) == []                   # and nothing heard
+        assert a.cmd("S6") == b"\r" and a.cmd("O") == b"\r"
+        assert a.cmd("O") == b"\a" and a.cmd("S5") == b"\a"       # open: no second open, no rate change
+        assert a.cmd("F") == b"F00\r"
+        assert a.cmd("t0282") == b"\a"               # DLC 2 with no data bytes: malformed
+        assert a.cmd("t02820100x") == b"\a" and a.cmd("t8002") == b"\a" and a.cmd("t0289" + "00" * 9) == b"\a"
+        assert a.cmd("T000000282" + "0100") == b"Z\r"   # extended: on the bus, the MCU ignores it
+        assert a.cmd("r0282") == b"z\r"
+        assert a.cmd("x" * 60) == b"\a"              # over-long line
+        assert a.cmd("") == b"\r" and a.cmd("M00000000") == b"\r" and a.cmd("Z0") == b"\r"
+        frames = a.frames(0.5)
+        ids = {int(f[1:4], 16) for f in frames}
+        assert {M.can_id(1, M.HEARTBEAT), M.can_id(1, M.TEL_STATE), M.can_id(1, M.TEL_SAFETY)} <= ids
+        assert all(len(f) == 5 + 2 * int(f[4:5]) for f in frames)
+        # HELLO_REQUEST (node 1) answered by HELLO + HELLO_BUILD, both with the MCU's seq
+        assert a.cmd("t0282" + "0201") == b"z\r"
+        hello = [f for f in a.frames(0.3) if f[1:4] in (b"031", b"032")]
+        assert [f[:5] for f in hello] == [b"t0318", b"t0326"] and hello[0][5:9] == hello[1][5:9]
+        assert hello[0][9:11] == b"01"                  # protocol version 1
+        assert a.cmd("C") == b"\r"
+        a.frames(0.05)
+        assert a.frames(0.3) == []                   # closed: the MCU's frames no longer pass
+        # listen-only hears the MCU but cannot send
+        assert a.cmd("L") == b"\r"
+        assert a.cmd("t0282" + "0301") == b"\a"
+        assert a.frames(0.3)
+        assert a.cmd("C") == b"\r"
+        # another bit rate than the MCU's: nothing passes either way
+        assert a.cmd("S5") == b"\r" and a.cmd("O") == b"\r"
+        assert a.cmd("t0282" + "0401") == b"z\r"
+        a.frames(0.05)
+        assert a.frames(0.3) == []
+        assert a.cmd("C") == b"\r"
+    finally:
+        a.close()
+
+
+def drive(link, seconds: float, speed: int = 300) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        link.send_setpoint(speed, 0)
+        link.poll()
+        time.sleep(0.01)
+
+
+def test_bus_off_stops_the_motors_and_is_reported(mcu):
+    with open_link(can_cfg(mcu)) as link:
+        link.wait_hello(5.0)
+        link.configure(CFG.drive, 5.0)
+        link.arm()
+        drive(link, 0.5)
+        assert link.telemetry.state == P.STATE_ARMED and link.telemetry.out_a != 0
+        assert link.heartbeat.bus_off_count == 0
+        os.kill(mcu.proc.pid, signal.SIGUSR1)          # the MCU's controller goes bus-off for 200 ms
+        lost = False
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            link.send_setpoint(300, 0)
+            link.poll()
+            lost = lost or link.link_lost(time.monotonic_ns())
+            if link.telemetry.state == P.STATE_FAULT and link.heartbeat.bus_off_count == 1:
+                break
+            time.sleep(0.01)
+        assert lost, "no telemetry during bus-off: the link must notice"
+        t = link.telemetry
+        assert t.state == P.STATE_FAULT and t.faults & P.FAULT_CAN_BUS_OFF
+        assert (t.out_a, t.out_b) == (0, 0)
+        assert link.heartbeat.bus_off_count == 1 and link.heartbeat.faults & P.FAULT_CAN_BUS_OFF
+        assert not link.link_lost(time.monotonic_ns())  # back on the bus
+        link.clear_faults()
+        deadline = time.monotonic() + 5.0
+        while link.telemetry.state != P.STATE_DISARMED and time.monotonic() < deadline:
+            link.poll()
+            time.sleep(0.01)
+        assert link.telemetry.state == P.STATE_DISARMED and link.telemetry.faults == 0
+
+
+def test_adapter_unplugged_watchdog_stops_then_reconnect(mcu, tmp_path):
+    clock = time.monotonic_ns
+    spy = serial.Serial(mcu.link_path, 115200, timeout=0)   # the MCU's UART shows its state meanwhile
+    dec = P.Decoder()
+    try:
+        with open_link(can_cfg(mcu), clock) as link:
+            link.wait_hello(5.0)
+            link.configure(CFG.drive, 5.0)
+            link.arm()
+            drive(link, 0.4)
+            assert link.telemetry.state == P.STATE_ARMED
+            spy.reset_input_buffer()
+            # unplug: the adapter's port fails under the link, and its path disappears
+            os.close(link._bus.serialPortOrig.fd)
+            target = os.readlink(mcu.can_path)
+            os.unlink(mcu.can_path)
+            link.poll()
+            link.send_setpoint(300, 0)
+            assert not link.connected and link.counters.io_errors >= 1 and link.last_error
+            tries = []
+            end = time.monotonic() + 0.6
+            while time.monotonic() < end:               # reconnect attempts fail, backing off
+                before = link.next_retry_ns
+                link.service(clock())
+                if link.next_retry_ns != before:
+                    tries.append(link.next_retry_ns)
+                time.sleep(0.005)
+            assert not link.connected and len(tries) >= 2
+            assert "no such port" in link.last_error
+            gaps = [b - a for a, b in zip(tries, tries[1:])]
+            assert gaps == sorted(gaps)                 # exponential backoff, capped
+            # meanwhile the MCU stopped by itself: its UART telemetry says so
+            states = [P.Telemetry().decode(f.payload) for f in dec.feed(spy.read(65536))
+                      if f.type == P.TELEMETRY]
+            assert states and states[-1].state == P.STATE_FAULT
+            assert states[-1].faults & P.FAULT_COMMAND_TIMEOUT and states[-1].out_a == 0
+            # plugged in again
+            os.symlink(target, mcu.can_path)
+            deadline = time.monotonic() + 5.0
+            while not (link.connected and link.hello is not None) and time.monotonic() < deadline:
+                link.service(clock())
+                link.poll()
+                time.sleep(0.005)
+            assert link.connected and link.counters.reconnects == 1
+            n0 = link.telemetry_count
+            while link.telemetry_count < n0 + 3 and time.monotonic() < deadline:
+                link.poll()
+                time.sleep(0.005)
+            assert link.telemetry.state == P.STATE_FAULT and link.telemetry.watchdog_trips == 1
+    finally:
+        spy.close()
+
+
+def test_lockstep_byte_accounting(tmp_path, binary):
+    with HostMcu(tmp_path, clock="lockstep", can=True, binary=binary) as mcu:
+        t = 0
+        mcu.step(t, 0, 0)
+        link = open_link(can_cfg(mcu), clock_ns=lambda: t * 1000)
+        try:
+            assert link.counters.tx_bytes == 10 + 6 + 2 * 2        # open + HELLO_REQUEST
+            for _ in range(3):
+                t += 1000
+                mcu.step(t, 0, 0, link_rx_total=link.counters.tx_bytes)
+                link.poll()
+            assert link.hello is not None                     # answered in the step it arrived
+            link.arm()
+            sent = {}
+            checked = 0
+            for _ in range(200):
+                sent[t // 1000 + 1] = link.send_setpoint(200, 0)
+                t += 1000
+                mcu.step(t, 0, 0, link_rx_total=link.counters.tx_bytes)
+                n0 = link.telemetry_count
+                for _ in range(50):                           # MCU -> computer: the pty's own pace
+                    link.poll()
+                    if link.telemetry_count != n0 or t % 20_000:
+                        break
+                    time.sleep(0.001)
+                tel = link.telemetry
+                if link.telemetry_count != n0 and tel.state == P.STATE_ARMED:
+                    # every setpoint was in before its step: the telemetry of tick u shows u's
+                    assert tel.last_seq == sent[tel.uptime_ms], (tel, sent[tel.uptime_ms])
+                    checked += 1
+            assert link.telemetry.state == P.STATE_ARMED and checked >= 8
+            link.close()                                      # python-can writes C\r: counted
+            t += 1000
+            mcu.step(t, 0, 0, link_rx_total=link.counters.tx_bytes)
+        finally:
+            link.close()
+        assert "lockstep:" not in mcu.stderr_text()           # the MCU never waited for bytes in vain
+
+
+def test_garbled_slcan_lines_are_counted_not_raised(tmp_path):
+    """A line python-can cannot parse (noise, a record cut off) costs only itself."""
+    import tty
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = tmp_path / "fake_adapter"
+    path.symlink_to(os.ttyname(slave))
+    try:
+        cfg = replace(CFG, "link", kind="can", interface="slcan", channel=str(path)).link
+        with open_link(cfg) as link:
+            os.read(master, 4096)                                   # what python-can sent at open
+            tel = M.encode_mcu(1, P.TELEMETRY, 9, bytes(range(44)))
+            lines = b"".join(b"t%03X%d%s\r" % (i, len(d), d.hex().upper().encode()) for i, d in tel)
+            os.write(master, b"t02\r" + b"z\r\a" + b"t0358ZZ\r" + lines)
+            deadline = time.monotonic() + 2.0
+            while link.telemetry_count == 0 and time.monotonic() < deadline:
+                link.poll()
+                time.sleep(0.005)
+            assert link.connected and link.telemetry_count == 1
+            assert link.telemetry.uptime_ms == int.from_bytes(bytes(range(16, 20)), "little")
+            assert link.counters.rx_errors == 2                     # the two garbled lines
+    finally:
+        os.close(master)
+        os.close(slave)
