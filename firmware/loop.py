@@ -17,6 +17,7 @@ import argparse
 import fnmatch
 import gc
 import json
+import linecache
 import logging
 import os
 import signal
@@ -697,16 +698,15 @@ def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
     snap0 = tracemalloc.take_snapshot().filter_traces(ignore)
     base, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
+    events0 = loop.events.head
     ran = loop.run(measured)
+    events = loop.events.head - events0
     _, peak = tracemalloc.get_traced_memory()
     snap1 = tracemalloc.take_snapshot().filter_traces(ignore)
     tracemalloc.stop()
     diff = snap1.compare_to(snap0, "lineno")
     net = sum(st.size_diff for st in diff)
-    pool = sum(st.size_diff for st in diff
-               if st.traceback[-1].filename.endswith("firmware/protocol.py")
-               and any(f.filename.endswith("firmware/protocol.py") and 399 <= f.lineno <= 410
-                       for f in st.traceback))
+    pool = sum(st.size_diff for st in diff if _in_decoder_pool(st.traceback))
     top = ["%+d B %+d blocks at %s:%d" % (st.size_diff, st.count_diff,
                                           st.traceback[-1].filename.rsplit("/", 2)[-1],
                                           st.traceback[-1].lineno)
@@ -715,4 +715,16 @@ def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
             "net_bytes": net, "pool_bytes": pool, "peak_bytes": peak - base,
             "frame_bytes": frame_bytes, "bytes_per_tick": net / ran if ran else 0.0,
             "gc_collections": loop.gc_collections - gc_before, "gc_enabled": gc.isenabled(),
-            "frames": loop.frames, "top": top}
+            "frames": loop.frames, "events": events, "top": top}
+
+
+def _in_decoder_pool(traceback) -> bool:
+    """An allocation made growing the link decoder's Frame pool (Frame() and the pool's append)."""
+    import inspect
+    lines, first = inspect.getsourcelines(P.Frame.__init__)
+    src = inspect.getsourcefile(P.Frame)
+    for f in traceback:
+        if f.filename == src and (first <= f.lineno < first + len(lines)
+                                  or "Frame()" in linecache.getline(src, f.lineno)):
+            return True
+    return False

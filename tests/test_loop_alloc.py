@@ -34,8 +34,10 @@ def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path):
     assert rep["ticks"] >= MEASURED
     assert rep["frames"] >= MEASURED // 2                 # the ticks really ran the vision
     # Python ints held in records are replaced every tick, so live-memory accounting has a few
-    # dozen bytes of phase noise; one leaked int per tick would be 280,000 B here.
+    # dozen bytes of phase noise (typically 300-600 B here); an event in the window (a stall on this
+    # shared machine) adds one-time formatting caches. One leaked object per tick would be
+    # >= 280,000 B: the bound sits far below that.
     net = rep["net_bytes"] - rep["pool_bytes"]
-    assert net <= 2048, rep
+    assert net <= (2048 if rep["events"] == 0 else 8192), rep
     assert rep["peak_bytes"] - rep["pool_bytes"] < rep["frame_bytes"] // 4, rep   # no frame copy
     assert rep["gc_collections"] == 0 and rep["gc_enabled"] is False, rep
