@@ -20,9 +20,9 @@ from firmware.config import Config
 
 from . import port as P
 from .endpoint import mavutil, open_endpoint, check_url
-from .errors import GcsError
+from .errors import GcsError  # noqa: F401  (raised by start(); re-exported)
 from .keyfile import load_key
-from .params import ParamStore, label
+from .params import ParamStore
 from .signing import SignatureGuard
 
 log = logging.getLogger("firmware.gcs")
@@ -496,4 +496,4 @@ def _i32(v: int) -> int:
     return max(-2**31, min(2**31 - 1, int(v)))
 
 
-__all__ = ["GcsLink", "GcsError", "label"]
+__all__ = ["GcsLink", "GcsError"]
