@@ -196,6 +196,24 @@ def loop_jitter() -> dict[str, float | int | str]:
     }
 
 
+def param_set_ms(n: int = 20) -> float:
+    """Median wall time of one accepted PARAM_SET (validate by loading + atomic save), ms: the
+    longest single piece of work the link thread does, i.e. its worst GIL hold against the tick."""
+    from firmware.gcs import ParamStore
+    with tempfile.TemporaryDirectory(prefix="bench-gcs-p-") as tmp:
+        overlay = Path(tmp) / "overlay.toml"
+        overlay.write_text("[loop]\nspeed_m_s = 0.5  # cruise\n")
+        store = ParamStore(load_config(overlay=overlay), overlay)
+        i = store.index_of("LOOP_SPEED")
+        times = []
+        for k in range(n):
+            t0 = time.perf_counter()
+            ok, why, _ = store.set(i, 0.5 + 0.01 * (k % 5))
+            times.append(time.perf_counter() - t0)
+            assert ok, why
+    return sorted(times)[n // 2] * 1000.0
+
+
 def measure() -> dict[str, float | int | str]:
     idle = _timer_loop_lateness_us(RUN_S)
     active = _active_run(10.0, with_timer=True)
@@ -207,6 +225,7 @@ def measure() -> dict[str, float | int | str]:
         "gcs_timer100_jitter_p99_us_idle": round(_p99(idle), 1),
         "gcs_timer100_jitter_p99_us_active": round(active["p99_us"], 1),
         "gcs_timer100_jitter_max_us_active": round(active["max_us"], 1),
+        "gcs_param_set_ms": round(param_set_ms(), 2),
     }
     try:
         out.update(loop_jitter())
