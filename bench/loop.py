@@ -3,7 +3,8 @@
 Each run is `python -m firmware` with a replay camera (a folder of synthetic 640×480 frames played
 at the loop rate, so every tick has a new frame) and the host build of the MCU program on a pty,
 timer pacing, default scheduler (no SCHED_FIFO: what an unprivileged user gets). Figures are the
-steady state after the first READY. `loop_alloc_bytes_per_tick` is from a separate run under
+steady state after the first READY. A third run at 100 Hz with SCHED_FIFO (`_fifo` suffix) shows
+what `[realtime] sched_priority` buys, where the OS permits it. `loop_alloc_bytes_per_tick` is from a separate run under
 tracemalloc (`--alloc-check`), which slows the tick, so it is not timed.
 """
 from __future__ import annotations
@@ -55,6 +56,20 @@ def measure() -> dict[str, float | int | str]:
                 out["frame_to_wire_p99_us" + sfx] = s["frame_to_wire_p99_us"]
                 out["loop_missed_ticks" + sfx] = s["missed"]
                 out["loop_control_overruns" + sfx] = s["overruns"]["control"]
+            # the same at 100 Hz with [realtime] sched_priority (SCHED_FIFO), where permitted
+            cfg = write_config(tmp / "fifo.toml", frames, mcu.link_path,
+                               camera={"replay_fps": 100.0},
+                               loop={"rate_hz": 100.0, "status_period_s": 2.0})
+            cfg.write_text(cfg.read_text() + "[realtime]\nsched_priority = 50\n")
+            s = _run(["--config", str(cfg), "--max-ticks", str(int(100 * (SECONDS + 1.5))),
+                      "--stats-json", "--quiet"], timeout=SECONDS * 4 + 30)["stats"]
+            if "sched_fifo" in s["realtime"]:
+                out["loop_jitter_p99_us_100hz_fifo"] = s["jitter_p99_us"]
+                out["loop_jitter_max_us_100hz_fifo"] = s["jitter_max_us"]
+                out["frame_to_wire_p99_us_100hz_fifo"] = s["frame_to_wire_p99_us"]
+                out["loop_tick_cpu_us_100hz_fifo"] = s["tick_cpu_p50_us"]
+            else:
+                out["loop_fifo_note"] = "SCHED_FIFO not permitted here"
             for name in ("loop_hz", "loop_jitter_p50_us", "loop_jitter_p99_us",
                          "loop_jitter_max_us", "loop_tick_cpu_us", "frame_to_wire_p99_us"):
                 out[name] = out[name + "_100hz"]

@@ -128,11 +128,13 @@ class VehicleLoop:
         self._status_ticks = 0
         self._status_frames = 0
         self._status_found = 0
+        self.realtime_applied: list[str] = []
         self.gc_collections = 0
         self.gc_safe_points = 0
         self.warm = False                       # steady state reached: stats reset, GC frozen
         self.settled_ns = 0
         self.settled_ticks = 0
+        self._reset_pending = False
 
     # ---- start-up (allocates freely) ---------------------------------------------------------
 
@@ -143,7 +145,7 @@ class VehicleLoop:
         if lp.clock == "sim" and cfg.camera.backend != "sim":
             raise FatalError(f"[loop] clock = \"sim\" needs [camera] backend = \"sim\" "
                              f"(got {cfg.camera.backend!r})")
-        apply_realtime(cfg.realtime, log)
+        self.realtime_applied = apply_realtime(cfg.realtime, log)
         if lp.arm_gpio >= 0:
             log.warning("loop: [loop] arm_gpio %d: no GPIO backend in this build; arm with "
                         "auto_arm or the ground station (request_arm)", lp.arm_gpio)
@@ -192,15 +194,20 @@ class VehicleLoop:
             idle_timeout_ns=self.frame_timeout_ns // 2)
 
     def _settle(self) -> None:
-        """Steady state begins: reset the statistics, freeze what start-up made, GC off."""
-        self.scheduler.reset_stats()
-        self.f2w.reset()
+        """Steady state begins: freeze what start-up made, GC off; the statistics are reset at
+        the start of the next tick, so this collection's time is not charged to the steady state."""
         gc.collect()
         gc.freeze()
         gc.disable()
         if self._on_gc not in gc.callbacks:
             gc.callbacks.append(self._on_gc)
         self.warm = True
+        self._reset_pending = True
+
+    def _reset_stats(self) -> None:
+        self._reset_pending = False
+        self.scheduler.reset_stats()
+        self.f2w.reset()
         self.settled_ns = _mono()
         self.settled_ticks = self.scheduler.ticks
 
@@ -222,7 +229,7 @@ class VehicleLoop:
                 "frame_to_wire_max_us": self.f2w.max_ns / 1000.0, "missed": s.missed,
                 "overruns": {t.name: t.overruns for t in (s.control,) + s.tasks},
                 "frames": self.frames, "found_frames": self.found_frames,
-                "gc_collections": self.gc_collections}
+                "gc_collections": self.gc_collections, "realtime": self.realtime_applied}
 
     def _on_gc(self, phase: str, info: dict) -> None:
         if phase == "start":
@@ -250,6 +257,8 @@ class VehicleLoop:
     # ---- the control tick: allocation-free ------------------------------------------------------
 
     def _control(self, now: int) -> None:
+        if self._reset_pending:
+            self._reset_stats()
         new = False
         found = False
         t0 = 0
