@@ -116,3 +116,16 @@ bool can_map_encode_cmd(uint8_t node, uint8_t type, uint16_t seq, const uint8_t 
     put(out, node, type, s, payload, len, NULL, 0);
     return true;
 }
+
+uint32_t can_map_btr(uint32_t apb1_hz, uint32_t bitrate)
+{
+    const uint32_t tq = 1u + 11u + 2u;
+    if (bitrate == 0u || apb1_hz % (tq * bitrate) != 0u) {
+        return 0u;
+    }
+    uint32_t brp = apb1_hz / (tq * bitrate);
+    if (brp < 1u || brp > 1024u) {
+        return 0u;
+    }
+    return (brp - 1u) | ((11u - 1u) << 16) | ((2u - 1u) << 20) | ((1u - 1u) << 24);
+}

@@ -61,6 +61,9 @@ size_t can_map_encode(uint8_t node, uint8_t type, uint16_t seq, const uint8_t *p
 /* MCU side: the HEARTBEAT frame. */
 void can_map_heartbeat(uint8_t node, uint8_t state, uint16_t faults, uint8_t tec, uint8_t rec,
                        uint16_t bus_offs, can_frame_t *out);
+/* bxCAN BTR register value for bitrate from the APB1 clock: 1 + 11 + 2 = 14 tq per bit (sample
+ * point 85.7 %), SJW 1; 0 when the clock is not an exact multiple (no bit-rate error allowed). */
+uint32_t can_map_btr(uint32_t apb1_hz, uint32_t bitrate);
 /* Computer side (tests, tools): one computer->MCU message as a frame; false if it has no CAN form. */
 bool can_map_encode_cmd(uint8_t node, uint8_t type, uint16_t seq, const uint8_t *payload, size_t len,
                         can_frame_t *out);

@@ -80,7 +80,6 @@ void CAN1_SCE_IRQHandler(void);
 #define NVIC_ICER(n)  REG(0xE000E180u + 4u * (n))
 
 #define APB1_HZ      42000000u
-#define TQ_PER_BIT   14u
 #define INIT_WAIT    200000u
 #define RXQ          32u   /* powers of two: index masks */
 #define TXQ          32u
@@ -121,8 +120,8 @@ void stm32_can_init(uint32_t bitrate)
     for (uint32_t i = 0; i < INIT_WAIT && !(CAN_MSR & MSR_INAK); i++) {
     }
     CAN_MCR = MCR_INRQ | MCR_ABOM | MCR_TXFP;
-    uint32_t brp = APB1_HZ / (TQ_PER_BIT * bitrate);
-    CAN_BTR = ((brp - 1u) & 0x3FFu) | ((11u - 1u) << 16) | ((2u - 1u) << 20) | ((1u - 1u) << 24);
+    uint32_t btr = can_map_btr(APB1_HZ, bitrate);
+    CAN_BTR = btr != 0u ? btr : can_map_btr(APB1_HZ, 500000u);   /* 500 kbit/s: BRP 6 */
 
     CAN_FMR |= FMR_FINIT;
     CAN_FA1R &= ~1u;
