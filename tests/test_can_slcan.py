@@ -279,3 +279,33 @@ def test_garbled_slcan_lines_are_counted_not_raised(tmp_path):
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_adapter_survives_random_input_under_asan(tmp_path):
+    """Random bytes and half-valid commands at the slcan pty of the ASan/UBSan build: no crash, no
+    sanitizer report, and the adapter still answers afterwards."""
+    import random
+    asan = mcu_runner.build("host-asan")
+    with HostMcu(tmp_path, clock="realtime", plant=False, can=True, binary=asan) as mcu:
+        a = Adapter(mcu.can_path)
+        try:
+            rnd = random.Random(6)
+            words = [b"S6", b"O", b"C", b"L", b"F", b"V", b"N", b"t0218", b"t02811", b"T0000002218",
+                     b"r0212", b"t03F8" + b"F" * 16, b"t0226" + b"00" * 3, b"t021" + b"9" * 40]
+            for _ in range(3000):
+                if rnd.random() < 0.5:
+                    chunk = bytes(rnd.randrange(256) for _ in range(rnd.randrange(1, 40)))
+                else:
+                    chunk = rnd.choice(words) + rnd.choice([b"\r", b"\n", b"\a", b""])
+                a.ser.write(chunk)
+            a.ser.write(b"\r\r")
+            time.sleep(0.3)
+            a.ser.reset_input_buffer()
+            a.buf = b""
+            a.cmd("C")
+            assert a.cmd("V") == b"V1013\r"
+            assert mcu.running()
+        finally:
+            a.close()
+        assert mcu.stop() == 0
+    assert "ERROR" not in mcu.stderr_text() and "runtime error" not in mcu.stderr_text()
