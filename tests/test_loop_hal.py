@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 
 import cv2
 import numpy as np
@@ -261,3 +262,72 @@ def test_realtime_settings_refused_give_one_warning_each_and_run_on():
     assert "cpu_affinity [4095]" in lines[0]
     assert "SCHED_FIFO not permitted" in lines[1]
     assert "mlockall refused" in lines[2]
+
+
+def test_v4l2_capture_thread_triple_buffers_and_reports_a_dead_device(tmp_path):
+    """The v4l2 backend's capture thread and hand-over, fed by a real OpenCV capture of a video
+    file in place of the device (there is no camera on the build machine): frames arrive in order,
+    the newest wins, grabs never block, and a capture that stops is a CameraError naming it."""
+    from firmware.hal.camera_v4l2 import V4l2Camera
+    video = tmp_path / "clip.avi"
+    wr = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (64, 48))
+    for i in range(40):
+        wr.write(np.full((48, 64, 3), 6 * i, np.uint8))
+    wr.release()
+
+    class Paced:
+        """The file capture at 100 fps, as a driver delivers frames (a file decodes at once)."""
+        def __init__(self) -> None:
+            self.cap = cv2.VideoCapture(str(video))
+
+        def read(self, image=None):
+            time.sleep(0.01)
+            return self.cap.read(image)
+
+        def get(self, prop):
+            return self.cap.get(prop)
+
+        def release(self):
+            self.cap.release()
+
+    class FileCamera(V4l2Camera):
+        def _open_capture(self):
+            return Paced()
+
+    cam = FileCamera(cam_cfg(backend="v4l2", device="/dev/video0"), time.monotonic_ns)
+    cam.open()
+    frame = np.zeros((48, 64, 3), np.uint8)
+    values, stamps = [], []
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            ts = cam.grab_into(frame)
+        except CameraError as exc:
+            assert "camera v4l2 /dev/video0: stopped delivering frames" in str(exc)
+            break
+        if ts:
+            values.append(int(frame[10, 10, 0]))
+            stamps.append(ts)
+        time.sleep(0.001)
+    else:
+        raise AssertionError("the end of the capture was never reported")
+    cam.close()
+    assert len(values) >= 10, values
+    assert values == sorted(values)                      # in order; some skipped is fine
+    assert values[-1] >= 200                             # up to the end of the clip
+    assert stamps == sorted(set(stamps))                 # each frame handed over once
+
+
+def test_v4l2_size_the_driver_will_not_give_is_named(tmp_path):
+    from firmware.hal.camera_v4l2 import V4l2Camera
+    video = tmp_path / "clip.avi"
+    wr = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (32, 24))
+    wr.write(np.zeros((24, 32, 3), np.uint8))
+    wr.release()
+
+    class FileCamera(V4l2Camera):
+        def _open_capture(self):
+            return cv2.VideoCapture(str(video))
+
+    with pytest.raises(CameraError, match="offers 32x24, \\[camera\\] asks for 64x48"):
+        FileCamera(cam_cfg(backend="v4l2", device="/dev/video0"), time.monotonic_ns).open()

@@ -39,27 +39,7 @@ class V4l2Camera(Camera):
         self._thread: threading.Thread | None = None
 
     def _open(self) -> None:
-        dev = self.device
-        target = int(dev) if dev.isdigit() else dev
-        if isinstance(target, str) and not os.path.exists(target):
-            raise CameraError(f"{self.label}: no such device")
-        # OpenCV logs its own multi-line warnings on failure; the CameraError below says it once.
-        level = cv2.utils.logging.getLogLevel()
-        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-        try:
-            cap = cv2.VideoCapture(target, cv2.CAP_V4L2)
-        finally:
-            cv2.utils.logging.setLogLevel(level)
-        if not cap.isOpened():
-            cap.release()
-            raise CameraError(f"{self.label}: cannot open (not a capture device, no permission, "
-                              f"or busy)")
-        self._cap = cap
-        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.cfg.pixel_format))
-        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
-        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
-        cap.set(cv2.CAP_PROP_FPS, self.cfg.fps)
-        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        self._cap = cap = self._open_capture()
         got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         if got != (self.width, self.height):
             raise CameraError(f"{self.label}: the driver offers {got[0]}x{got[1]}, "
@@ -77,6 +57,31 @@ class V4l2Camera(Camera):
                 raise CameraError(f"{self.label}: no frame within {self.cfg.open_timeout_s:g} s "
                                   f"({self._failed or 'timeout'})")
             time.sleep(0.005)
+
+    def _open_capture(self) -> cv2.VideoCapture:
+        """The V4L2 device with the requested format, size, rate and a one-buffer queue."""
+        dev = self.device
+        target = int(dev) if dev.isdigit() else dev
+        if isinstance(target, str) and not os.path.exists(target):
+            raise CameraError(f"{self.label}: no such device")
+        # OpenCV logs its own multi-line warnings on failure; the CameraError below says it once.
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        try:
+            cap = cv2.VideoCapture(target, cv2.CAP_V4L2)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
+        if not cap.isOpened():
+            cap.release()
+            raise CameraError(f"{self.label}: cannot open (not a capture device, no permission, "
+                              f"or busy)")
+        self._cap = cap                          # released by _close if a check below fails
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*self.cfg.pixel_format))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+        cap.set(cv2.CAP_PROP_FPS, self.cfg.fps)
+        cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        return cap
 
     def _capture(self) -> None:
         """Capture thread: read into the back buffer, then swap it with the ready one."""
