@@ -8,7 +8,8 @@
    predicted from the commands already sent, so the law steers from where the vehicle will be.
 3. Pure pursuit: the goal is the point of the line at the lookahead distance (growing with speed);
    the curvature of the arc through it, tangent to the heading, is 2 y / d^2. On a circle of any
-   radius this has no steady-state offset, unlike an angle-to-steering map.
+   radius this has no steady-state offset, unlike an angle-to-steering map. A lookahead nearer than
+   the camera sees is reached by extrapolating the curvature towards the near points.
 4. Curve speed: the sharpest arc towards any of the line's points (the farthest preview the curve
    coming) caps the speed at sqrt(lat_acc / curvature), below the tyres' grip; the cap is released
    slowly (`speed_rise_m_s2`) so the vehicle does not surge between bends.
@@ -23,6 +24,7 @@ from firmware.camera_model import PIXEL_CENTRE, CameraModel
 from firmware.controllers import Controller
 
 MIN_CURVATURE = 1e-3            # 1/m: below this the curve speed cap is "no cap"
+FIT_RANGE_M = 0.40              # line points this near are used to extrapolate to a short lookahead
 
 
 class AinsController(Controller):
@@ -78,8 +80,8 @@ class AinsController(Controller):
         far_x = far_y = math.nan
         k_max = 0.0
         near_r = math.inf
-        # Least-squares sums for the fit y = a + b x + c x^2 of the line in the predicted frame.
-        s0 = sx = sx2 = sx3 = sx4 = sy = sxy = sx2y = 0.0
+        # Least-squares sums for kappa_i = alpha + beta r_i over the near points (extrapolation).
+        n_k = sr = sr2 = sk = srk = 0.0
         for i in range(pts.shape[0]):
             x = pts[i, 0]
             if x != x:
@@ -90,18 +92,15 @@ class AinsController(Controller):
             r = math.hypot(x, y)
             if r < 0.02:
                 continue
-            x2 = x * x
-            s0 += 1.0
-            sx += x
-            sx2 += x2
-            sx3 += x2 * x
-            sx4 += x2 * x2
-            sy += y
-            sxy += x * y
-            sx2y += x2 * y
             if r < near_r:
                 near_r = r
             k_i = 2.0 * y / (r * r)
+            if r <= FIT_RANGE_M:
+                n_k += 1.0
+                sr += r
+                sr2 += r * r
+                sk += k_i
+                srk += r * k_i
             if abs(k_i) > k_max:
                 k_max = abs(k_i)
             if gx != gx and r >= look:
@@ -115,22 +114,21 @@ class AinsController(Controller):
             prev_x, prev_y, prev_r = x, y, r
         if far_r < 0.0:
             return
-        if look < near_r and s0 >= 3.0:
-            # The lookahead is nearer than the camera sees: extrapolate the fitted line back to it.
-            # (Short lookahead = little corner cutting at curve changes; the fit keeps it smooth.)
-            fit = _quadratic(s0, sx, sx2, sx3, sx4, sy, sxy, sx2y)
-            if fit is not None:
-                a, b, c = fit
-                gx = look
-                for _ in range(3):
-                    gy = a + b * gx + c * gx * gx
-                    q = look * look - gy * gy
-                    gx = math.sqrt(q) if q > 0.0 else 0.0
-                gy = a + b * gx + c * gx * gx
+        kappa = math.nan
+        if look < near_r and n_k >= 2.0:
+            # The lookahead is nearer than the camera sees: take pure pursuit's curvature towards
+            # each near point as a straight line in the distance, at the lookahead (exact on an arc,
+            # where they are all the same; a fitted parabola would bend away from the arc).
+            den = n_k * sr2 - sr * sr
+            if abs(den) > 1e-12:
+                beta = (n_k * srk - sr * sk) / den
+                kappa = (sk - beta * sr) / n_k + beta * look
+                gy = 0.5 * kappa * look * look
+                gx = math.sqrt(max(look * look - gy * gy, 0.0))
         if gx != gx:                          # the line ends before the lookahead: aim at its far end
             gx, gy = far_x, far_y
-        d2 = gx * gx + gy * gy
-        kappa = 2.0 * gy / d2
+        if kappa != kappa:
+            kappa = 2.0 * gy / (gx * gx + gy * gy)
         self.goal_x, self.goal_y = gx, gy
         self.path_curvature = k_max
         # Curve speed cap: drop at once, release at speed_rise_m_s2.
@@ -146,17 +144,6 @@ class AinsController(Controller):
         self._vcap = cap
         self.curvature_1pm = kappa
         self.speed_m_s = cap
-
-
-def _quadratic(s0, sx, sx2, sx3, sx4, sy, sxy, sx2y):
-    """(a, b, c) of the least-squares y = a + b x + c x^2 from the sums (Cramer's rule), or None."""
-    det = s0 * (sx2 * sx4 - sx3 * sx3) - sx * (sx * sx4 - sx3 * sx2) + sx2 * (sx * sx3 - sx2 * sx2)
-    if abs(det) < 1e-18:
-        return None
-    a = (sy * (sx2 * sx4 - sx3 * sx3) - sx * (sxy * sx4 - sx3 * sx2y) + sx2 * (sxy * sx3 - sx2 * sx2y)) / det
-    b = (s0 * (sxy * sx4 - sx3 * sx2y) - sy * (sx * sx4 - sx3 * sx2) + sx2 * (sx * sx2y - sxy * sx2)) / det
-    c = (s0 * (sx2 * sx2y - sxy * sx3) - sx * (sx * sx2y - sxy * sx2) + sy * (sx * sx3 - sx2 * sx2)) / det
-    return a, b, c
 
 
 CONTROLLER = AinsController
