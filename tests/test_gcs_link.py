@@ -190,3 +190,33 @@ def test_link_makes_no_reference_cycles(rig):
         assert gc.collect() < 20          # a cycle per message would leave hundreds
     finally:
         gc.enable()
+
+
+def test_link_thread_leaves_real_time_priority_to_the_loop(tmp_path):
+    """Started from a SCHED_FIFO loop thread, the link thread runs on the default scheduler."""
+    import os
+    import threading
+    cfg, overlay = gcs_config(tmp_path)
+    result: dict[str, int] = {}
+
+    def fifo_loop_thread() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        except OSError as exc:
+            result["refused"] = exc.errno
+            return
+        link = GcsLink(cfg, VehicleDouble(), overlay=overlay).start()
+        try:
+            assert wait_until(lambda: link._thread.native_id is not None)
+            time.sleep(0.2)
+            result["loop"] = os.sched_getscheduler(0)
+            result["link"] = os.sched_getscheduler(link._thread.native_id)
+        finally:
+            link.stop()
+
+    t = threading.Thread(target=fifo_loop_thread)
+    t.start()
+    t.join(10)
+    if "refused" in result:
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert result["loop"] == os.SCHED_FIFO and result["link"] == os.SCHED_OTHER

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import threading
 import time
@@ -123,6 +124,7 @@ class GcsLink:
     # ---- the thread ------------------------------------------------------------------------------
 
     def _run(self) -> None:
+        _default_scheduler()
         now = time.monotonic_ns()
         self._t0 = now
         self._hb_due = self._tel_due = now
@@ -475,6 +477,20 @@ class GcsLink:
 
     def _boot_ms(self, now: int) -> int:
         return ((now - self._t0) // 1_000_000) & 0xFFFFFFFF
+
+
+def _default_scheduler() -> None:
+    """Put the calling (link) thread on the default scheduler.
+
+    A thread inherits its creator's policy: started by a loop running SCHED_FIFO ([realtime]
+    sched_priority), the link would compete with the tick at real-time priority. Lowering one's own
+    priority is always permitted.
+    """
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):     # not Linux, or a sandbox that forbids the call
+        pass
 
 
 def _whole(x: float) -> int | None:
