@@ -63,3 +63,12 @@ def test_process_runs_are_repeatable(tmp_path):
     b = run(tmp_path / "b", speed=1.5)
     a.pop("wall_s"), b.pop("wall_s")
     assert a == b
+
+
+def test_make_sim_default_run_completes_the_default_course(tmp_path):
+    # What `make sim` runs: the default course, ains, 2.0 m/s, the vehicle program and the MCU host build.
+    rep = run(tmp_path, speed=2.0, course="default.json")
+    assert rep["completed"] and rep["mode"] == "process", rep
+    assert rep["line_lost_events"] == 0 and rep["mcu_faults"] == 0 and rep["slide_s"] == 0.0
+    assert rep["rms_cte_m"] <= 0.015
+    assert rep["top_speed_m_s"] > 1.9
