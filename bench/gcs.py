@@ -176,24 +176,32 @@ def loop_jitter() -> dict[str, float | int | str]:
             cfg = write_config(tmp / "c.toml", frames, mcu.link_path,
                                camera={"replay_fps": float(LOOP_HZ)},
                                loop={"rate_hz": float(LOOP_HZ), "status_period_s": 2.0})
-            runs: dict[bool, list[dict]] = {False: [], True: []}
-            for _ in range(PAIRS):               # interleaved, so a load change hits both sides
-                for with_gcs in (False, True):
-                    runs[with_gcs].append(_loop_run(cfg, with_gcs))
+            fifo = cfg.with_name("fifo.toml")
+            fifo.write_text(cfg.read_text() + "[realtime]\nsched_priority = 50\n")
+            out: dict[str, float | int | str] = {}
+            for path, sfx in ((cfg, ""), (fifo, "_fifo")):
+                runs: dict[bool, list[dict]] = {False: [], True: []}
+                for _ in range(PAIRS):               # interleaved, so a load change hits both sides
+                    for with_gcs in (False, True):
+                        runs[with_gcs].append(_loop_run(path, with_gcs))
+                if sfx and "sched_fifo" not in runs[True][0].get("realtime", ()):
+                    out["loop_jitter_p99_us_gcs_fifo_error"] = "SCHED_FIFO not permitted here"
+                    continue
 
-    def mean(with_gcs: bool, key: str) -> float:
-        return round(sum(r[key] for r in runs[with_gcs]) / len(runs[with_gcs]), 1)
+                def mean(with_gcs: bool, key: str) -> float:
+                    return round(sum(r[key] for r in runs[with_gcs]) / len(runs[with_gcs]), 1)
 
-    return {
-        "loop_jitter_p99_us_nogcs": mean(False, "jitter_p99_us"),
-        "loop_jitter_p99_us_gcs": mean(True, "jitter_p99_us"),
-        "loop_jitter_max_us_nogcs": mean(False, "jitter_max_us"),
-        "loop_jitter_max_us_gcs": mean(True, "jitter_max_us"),
-        "loop_tick_cpu_us_gcs": mean(True, "tick_cpu_p50_us"),
-        "loop_missed_ticks_gcs": sum(r["missed"] for r in runs[True]),
-        "gcs_loop_rx_messages": sum(r["gcs"]["rx_messages"] for r in runs[True]),
-        "gcs_bench_loadavg_1min": round(os.getloadavg()[0], 2),
-    }
+                out.update({
+                    "loop_jitter_p99_us_nogcs" + sfx: mean(False, "jitter_p99_us"),
+                    "loop_jitter_p99_us_gcs" + sfx: mean(True, "jitter_p99_us"),
+                    "loop_jitter_max_us_nogcs" + sfx: mean(False, "jitter_max_us"),
+                    "loop_jitter_max_us_gcs" + sfx: mean(True, "jitter_max_us"),
+                    "loop_tick_cpu_us_gcs" + sfx: mean(True, "tick_cpu_p50_us"),
+                    "loop_missed_ticks_gcs" + sfx: sum(r["missed"] for r in runs[True]),
+                    "gcs_loop_rx_messages" + sfx: sum(r["gcs"]["rx_messages"] for r in runs[True]),
+                })
+    out["gcs_bench_loadavg_1min"] = round(os.getloadavg()[0], 2)
+    return out
 
 
 def param_set_ms(n: int = 20) -> float:
