@@ -135,6 +135,7 @@ class LoopConfig:
     speed_m_s: float = rng(0.0, 10.0)
     auto_arm: bool = field()
     arm_gpio: int = rng(-1, 1023)
+    arm_gpio_active_low: bool = field()
     line_lost_timeout_s: float = rng(0.0, 60.0)
     line_lost_speed_factor: float = rng(0.0, 1.0)
     reacquire_frames: int = rng(1, 1000)

@@ -70,6 +70,7 @@ EV_DISARM = 15
 EV_CLEAR = 16
 EV_GC = 17              # arg: objects collected at a safe point
 EV_LINK_STALE = 18      # arg: ms since telemetry
+EV_BUTTON = 19          # arg: the vehicle state when the arm button was pressed
 
 _CAMERA_RETRY_MIN_NS = 100_000_000
 _CAMERA_RETRY_MAX_NS = 2_000_000_000
@@ -80,6 +81,65 @@ _I16 = 32767
 
 class FatalError(Exception):
     """A start-up problem the user must fix; one line, non-zero exit."""
+
+
+class GpioButton:
+    """An arm/disarm push button on a GPIO line, through the kernel's sysfs GPIO interface.
+
+    `[loop] arm_gpio` is the sysfs GPIO number (Raspberry Pi OS with kernel 6.6+: 512 + the BCM
+    number; `cat /sys/kernel/debug/gpio` shows the mapping). The line is exported and set to input
+    at start; the link task polls its value at 50 Hz (one pread, no allocation that outlives it).
+    A press (two polls in a row at the active level: debounced) arms when READY and disarms when
+    armed. `AINS_GPIO_SYSFS` overrides /sys/class/gpio (tests use a scratch directory; the real pin
+    cannot exist on a build machine). A libgpiod backend would replace this class only.
+    """
+
+    __slots__ = ("number", "active", "fd", "root", "_level_run", "_pressed", "presses")
+
+    def __init__(self, number: int, active_low: bool) -> None:
+        self.number = number
+        self.active = b"0" if active_low else b"1"
+        self.root = os.environ.get("AINS_GPIO_SYSFS", "/sys/class/gpio")
+        self.fd = -1
+        self._level_run = 0
+        self._pressed = False
+        self.presses = 0
+
+    def open(self) -> None:
+        """Export the line and open its value file; FatalError naming the GPIO when impossible."""
+        d = os.path.join(self.root, "gpio%d" % self.number)
+        try:
+            if not os.path.isdir(d):
+                with open(os.path.join(self.root, "export"), "w") as fh:
+                    fh.write(str(self.number))
+                deadline = time.monotonic() + 1.0
+                while not os.path.isdir(d) and time.monotonic() < deadline:
+                    time.sleep(0.01)
+            try:
+                with open(os.path.join(d, "direction"), "w") as fh:
+                    fh.write("in")
+            except OSError:
+                pass                         # already an input, or fixed by the board's overlay
+            self.fd = os.open(os.path.join(d, "value"), os.O_RDONLY)
+        except OSError as exc:
+            raise FatalError(f"[loop] arm_gpio {self.number}: cannot use {d}: "
+                             f"{exc.strerror}") from exc
+
+    def pressed(self) -> bool:
+        """Poll once; True on the poll that completes a debounced press."""
+        if os.pread(self.fd, 1, 0) == self.active:
+            self._level_run += 1
+            if self._level_run == 2:
+                self.presses += 1
+                return True
+        else:
+            self._level_run = 0
+        return False
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
 
 
 def _i16(x: float) -> int:
@@ -97,6 +157,7 @@ class VehicleLoop:
         self.sm = VS.VehicleStateMachine(cfg.loop, on_transition=self._on_transition)
         self.f2w = Histogram(2, 10000)          # frame grabbed → setpoint bytes written
         self.bridge: SimBridge | None = None
+        self.button: GpioButton | None = None
         self.camera: Camera | None = None
         self.link = None
         self.detector = None
@@ -147,8 +208,8 @@ class VehicleLoop:
                              f"(got {cfg.camera.backend!r})")
         self.realtime_applied = apply_realtime(cfg.realtime, log)
         if lp.arm_gpio >= 0:
-            log.warning("loop: [loop] arm_gpio %d: no GPIO backend in this build; arm with "
-                        "auto_arm or the ground station (request_arm)", lp.arm_gpio)
+            self.button = GpioButton(lp.arm_gpio, lp.arm_gpio_active_low)
+            self.button.open()
         from firmware.vision import LineDetector       # imported here: its import is the slow one
         self.detector = LineDetector(cfg)
         self.controller = make_controller(cfg)
@@ -383,6 +444,12 @@ class VehicleLoop:
         if state != self._mcu_state and link.telemetry_count:
             self.events.push(EV_MCU_STATE, (self._mcu_state & 0xFF) | state << 8, now)
             self._mcu_state = state
+        if self.button is not None and self.button.pressed():
+            self.events.push(EV_BUTTON, self.sm.state, now)
+            if self.sm.state in VS.ARMED_STATES or self.sm.state == VS.ARMING:
+                self.sm.request_disarm()
+            else:
+                self.sm.request_arm()
         if link.fault_events != self._fault_events:
             self._fault_events = link.fault_events
             f = link.last_fault
@@ -501,6 +568,10 @@ class VehicleLoop:
             log.info("mcu: DISARM sent")
         elif code == EV_CLEAR:
             log.info("mcu: CLEAR_FAULTS sent")
+        elif code == EV_BUTTON:
+            log.info("button: GPIO %d pressed in %s: %s", self.cfg.loop.arm_gpio,
+                     VS.STATE_NAMES[arg], "disarm" if arg in VS.ARMED_STATES or arg == VS.ARMING
+                     else "arm")
         elif code == EV_GC:
             log.info("loop: garbage collected at a safe point (%d objects)", arg)
 
@@ -569,6 +640,8 @@ class VehicleLoop:
             link.close()
         if self.camera is not None:
             self.camera.close()
+        if self.button is not None:
+            self.button.close()
         if self.bridge is not None:
             self.bridge.close()
         if self._on_gc in gc.callbacks:

@@ -68,10 +68,10 @@ def write_config(path: Path, frames: Path | str, port: str, camera: dict | None 
 class LoopProc:
     """`python -m firmware` as a child; its stderr lines collected by a thread."""
 
-    def __init__(self, config: Path, *extra: str) -> None:
+    def __init__(self, config: Path, *extra: str, env: dict | None = None) -> None:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "firmware", "--config", str(config), *extra], cwd=REPO,
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: list[str] = []
         self._q: queue.Queue[str] = queue.Queue()
         self._t = threading.Thread(target=self._read, daemon=True)
@@ -399,3 +399,48 @@ def test_ground_station_link_is_started_when_enabled_and_bad_url_is_named(tmp_pa
     lp = LoopProc(cfg, "--overlay", str(ov), "--max-ticks", "150")
     assert lp.finish() == 0, lp.log()
     assert " -> FOLLOWING" in lp.log()
+
+
+def test_arm_button_on_a_gpio_line_arms_and_disarms(tmp_path, mcu):
+    """The sysfs GPIO backend against a scratch directory (the real pin cannot exist here)."""
+    frames = make_frames(tmp_path / "f", "L" * 10)
+    sysfs = _mkdir(tmp_path / "gpio")
+    value = _mkdir(sysfs / "gpio17") / "value"
+    value.write_text("1\n")                                   # released (active low)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path,
+                       loop={"auto_arm": False, "arm_gpio": 17})
+    env = dict(os.environ, AINS_GPIO_SYSFS=str(sysfs))
+    lp = LoopProc(cfg, "--max-ticks", "3000", env=env)
+
+    def press() -> None:                                       # held 0.3 s, then released 0.3 s
+        value.write_text("0\n")
+        time.sleep(0.3)
+        value.write_text("1\n")
+        time.sleep(0.3)
+
+    try:
+        lp.wait_for("BOOT -> READY")
+        time.sleep(1.5)
+        assert "ARMING" not in lp.log()                       # no auto_arm: waits for the button
+        press()
+        i = lp.wait_for("button: GPIO 17 pressed in READY: arm")
+        lp.wait_for(" -> FOLLOWING", after=i)
+        press()
+        j = lp.wait_for("pressed in FOLLOWING: disarm", after=i)
+        lp.wait_for("FOLLOWING -> READY (disarm requested)", after=j)
+        lp.proc.send_signal(signal.SIGTERM)
+        assert lp.finish() == 0, lp.log()
+    finally:
+        lp.kill()
+    assert (sysfs / "export").exists() is False               # the line was already exported
+
+
+def test_arm_button_that_cannot_be_used_is_named(tmp_path, mcu):
+    frames = make_frames(tmp_path / "f", "L")
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, loop={"arm_gpio": 23})
+    r = subprocess.run([sys.executable, "-m", "firmware", "--config", str(cfg), "--max-ticks", "5"],
+                       cwd=REPO, capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ, AINS_GPIO_SYSFS=str(tmp_path / "no-gpio")))
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "[loop] arm_gpio 23: cannot use" in lines[0], r.stderr
