@@ -72,3 +72,12 @@ def test_make_sim_default_run_completes_the_default_course(tmp_path):
     assert rep["line_lost_events"] == 0 and rep["mcu_faults"] == 0 and rep["slide_s"] == 0.0
     assert rep["rms_cte_m"] <= 0.015
     assert rep["top_speed_m_s"] > 1.9
+
+
+def test_byte_corruption_and_loss_are_ridden_out(tmp_path):
+    # 1 byte in 500 corrupted and 1 in 1000 lost: ~3 % of the 12-byte setpoints never count, the
+    # CRC rejects them, the next one (33 ms later) feeds the watchdog; the run is unaffected.
+    rep = run(tmp_path, "corrupt=2e-3,loss=1e-3")
+    assert rep["completed"] and rep["mcu_faults"] == 0, rep
+    assert rep["link_bytes_corrupted"] > 0 and rep["link_bytes_dropped"] > 0
+    assert rep["rms_cte_m"] < 0.010
