@@ -46,6 +46,7 @@ WHY_NAMES = ("", "booted", "arm requested", "MCU armed", "MCU did not arm", "lin
 
 _ARM_TIMEOUT_NS = 1_000_000_000     # ARM sent, MCU not ARMED after this: back to READY
 _RETRY_NS = 1_000_000_000           # auto arm / auto clear retry period
+_SETTLE_NS = 500_000_000            # READY with the MCU still ARMED this long: DISARM it again
 
 
 class VehicleStateMachine:
@@ -155,8 +156,9 @@ class VehicleStateMachine:
             if self._req_disarm:
                 self._req_disarm = False
                 self._req_arm = False
-            if mcu_state == protocol.STATE_ARMED:
+            if mcu_state == protocol.STATE_ARMED and now - self.entered_ns > _SETTLE_NS:
                 act |= ACT_DISARM                # nobody armed it through us: not ours to drive
+                self.entered_ns = now            # (telemetry lags a DISARM we just sent: wait)
             elif self._req_arm or (self.auto_arm and now >= self.next_auto_ns):
                 self._req_arm = False
                 act |= ACT_ARM

@@ -241,3 +241,15 @@ def test_requests_from_another_thread_are_taken_by_the_next_tick():
     t.start()
     t.join()
     assert w.tick() & VS.ACT_ARM
+
+
+def test_ready_disarms_an_mcu_armed_behind_its_back_once_telemetry_had_time():
+    sm, seen = machine()
+    w = World(sm)
+    w.tick()
+    w.mcu_state = P.STATE_ARMED                        # armed by someone else (or a lagging DISARM)
+    acts = [w.sm.step(w.t + i * 10 * MS, True, True, True, True, True, True, P.STATE_ARMED, 0)
+            for i in range(1, 120)]
+    n = sum(1 for a in acts if a & VS.ACT_DISARM)
+    assert 1 <= n <= 3                                 # re-sent every 0.5 s, not every tick
+    assert sm.state == VS.READY
