@@ -55,7 +55,7 @@ class GcsLink:
         self.counters: dict[str, int] = dict.fromkeys((
             "rx_bytes", "rx_datagrams", "rx_messages", "rx_bad_data", "rx_truncated", "unsigned_refused", "badsig_refused",
             "replay_refused", "commands", "commands_denied", "manual_inputs", "manual_timeouts",
-            "params_set", "params_refused", "gcs_failsafes", "internal_errors"), 0)
+            "params_set", "params_refused", "gcs_failsafes", "tcp_disconnects", "internal_errors"), 0)
         self._conn: Any = None
         self._guard: SignatureGuard | None = None
         self._thread: threading.Thread | None = None
@@ -107,7 +107,7 @@ class GcsLink:
     @property
     def local_address(self) -> tuple[str, int] | None:
         """The bound UDP/TCP address (tests bind port 0 and ask)."""
-        sock = getattr(self._conn, "port", None)
+        sock = getattr(self._conn, "listen", None) or getattr(self._conn, "port", None)
         try:
             return sock.getsockname() if sock is not None and hasattr(sock, "getsockname") else None
         except OSError:
@@ -181,12 +181,22 @@ class GcsLink:
                 for m in msgs:
                     self._dispatch(m)
         else:
+            was_connected = _tcp_connected(conn)
             data = conn.recv(4096)
             if data:
                 self.counters["rx_bytes"] += len(data)
                 for m in self._parse(data if isinstance(data, (bytes, bytearray)) else data.encode(),
                                      datagram=False):
                     self._dispatch(m)
+            elif was_connected:
+                # readable but empty: the TCP peer closed. pymavlink would report "" forever
+                # (a busy loop); drop the socket so tcpin listens again and tcp reconnects
+                self.counters["tcp_disconnects"] += 1
+                self._reset_parser()
+                conn.port.close()
+                conn.port = None
+                if isinstance(conn, mavutil.mavtcpin):
+                    conn.fd = conn.listen.fileno()
 
     def _parse(self, data: bytes, datagram: bool) -> list[Any]:
         """Whole messages in `data`; BAD_DATA and parser exceptions are counted, never raised."""
@@ -477,6 +487,11 @@ class GcsLink:
 
     def _boot_ms(self, now: int) -> int:
         return ((now - self._t0) // 1_000_000) & 0xFFFFFFFF
+
+
+def _tcp_connected(conn: Any) -> bool:
+    return (isinstance(conn, (mavutil.mavtcp, mavutil.mavtcpin)) and conn.port is not None
+            and conn.fd == conn.port.fileno())
 
 
 def _default_scheduler() -> None:
