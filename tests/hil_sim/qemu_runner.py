@@ -11,6 +11,7 @@
 manager) for the second MCU tier: the image cross-built for QEMU's `netduinoplus2` machine, run as
 
     qemu-system-arm -M netduinoplus2 -kernel IMAGE -nographic -monitor none
+                    -qmp unix:QMP,server=on,wait=off              # pause()/resume()
                     -serial pty                                   # USART1: the link
                     -serial unix:SOCK,server=on,wait=on           # USART2: the plant port
 
@@ -41,6 +42,7 @@ from __future__ import annotations
 import array
 import binascii
 import fcntl
+import json
 import os
 import re
 import selectors
@@ -130,6 +132,12 @@ class QemuMcu:
         self.plant_in_sent = 0            # PLANT_IN records written (keepalives included)
         self.plant_in_coalesced = 0       # PLANT_IN replaced by a newer one before it was written
         self._pending_in: bytes | None = None
+        self.paused = False
+        self._paused_at = 0.0
+        self._latest_at = 0.0
+        self._qmp_path = ""
+        self._qmp_sock: socket.socket | None = None
+        self._qmp_file = None
         self._slave_fd: int | None = None
         self._sock: socket.socket | None = None
         self._sockdir: str | None = None
@@ -156,11 +164,15 @@ class QemuMcu:
         if len(sock_path) > UNIX_PATH_MAX:
             self._sockdir = tempfile.mkdtemp(prefix="ains-qemu-")
             sock_path = os.path.join(self._sockdir, "plant.sock")
-        if os.path.exists(sock_path):
-            os.unlink(sock_path)
+        qmp_path = os.path.join(os.path.dirname(sock_path), "mcu_qmp.sock")
+        for path in (sock_path, qmp_path):
+            if os.path.exists(path):
+                os.unlink(path)
         self.plant_address = "unix:" + sock_path
         args = [QEMU, "-M", MACHINE, "-kernel", str(image), "-nographic", "-monitor", "none",
+                "-qmp", "unix:%s,server=on,wait=off" % qmp_path,
                 "-serial", "pty", "-serial", "unix:%s,server=on,wait=on" % sock_path]
+        self._qmp_path = qmp_path
         stderr = open(self._stderr_path, "wb")
         try:
             self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -228,9 +240,58 @@ class QemuMcu:
         s.settimeout(self.keepalive_s)
         self._sock = s
 
+    # ---- pause / resume (QMP) -------------------------------------------------------------
+
+    def pause(self) -> None:
+        """Stop the guest. QEMU's virtual clock stops with it (the MCU's uptime, SysTick and TIM2
+        do not advance), so a simulator that fell behind can catch up without the MCU noticing."""
+        self._qmp("stop")
+        self.paused = True
+        self._paused_at = time.monotonic()
+
+    def resume(self) -> None:
+        self._qmp("cont")
+        self.paused = False
+
+    def clock_us(self) -> int | None:
+        """The MCU's clock now, estimated from the newest PLANT_OUT (its tick time) plus the wall time
+        since it arrived (frozen while paused); None before the first PLANT_OUT."""
+        with self._lock:
+            if self._latest is None:
+                return None
+            t, arrived = self._latest.time_us, self._latest_at
+        now = self._paused_at if self.paused else time.monotonic()
+        return t + max(0, int((now - arrived) * 1e6))
+
+    def _qmp(self, command: str) -> None:
+        if self._qmp_file is None:
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(5.0)
+            s.connect(self._qmp_path)
+            self._qmp_sock = s
+            self._qmp_file = s.makefile("rwb")
+            self._qmp_file.readline()                                # the greeting
+            self._qmp_call("qmp_capabilities")
+        self._qmp_call(command)
+
+    def _qmp_call(self, command: str) -> None:
+        assert self._qmp_file is not None
+        self._qmp_file.write(json.dumps({"execute": command}).encode() + b"\n")
+        self._qmp_file.flush()
+        while True:                                                  # skip events (STOP, RESUME)
+            reply = json.loads(self._qmp_file.readline() or b"{}")
+            if "return" in reply:
+                return
+            if "error" in reply or not reply:
+                raise McuError("QMP %s failed: %r" % (command, reply))
+
     def stop(self) -> int:
         """End QEMU, wait, return its exit code (safe to call twice)."""
         self._stop.set()
+        if self._qmp_sock is not None:
+            self._qmp_file.close()
+            self._qmp_sock.close()
+            self._qmp_sock = self._qmp_file = None
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
@@ -288,11 +349,15 @@ class QemuMcu:
              link_rx_total: int = 0) -> PlantOut:
         raise McuError("QEMU runs in realtime only: use send_plant()/latest(), not step()")
 
-    def send_plant(self, enc_a: int, enc_b: int, battery_mv: int = 12000) -> None:
-        """Update the encoder counts and battery voltage the MCU reads (repeated as a keepalive)."""
+    def send_plant(self, enc_a: int, enc_b: int, battery_mv: int = 12000, time_us: int | None = None) -> None:
+        """Update the encoder counts and battery voltage the MCU reads (repeated as a keepalive).
+
+        `time_us` is when the counts were true, on any clock that runs at the MCU's rate (the firmware
+        estimates the offset): the simulator's time in the MCU's clock, or by default the wall clock
+        (right for a plant integrated in wall time)."""
         if self._sock is None:
             raise McuError("QEMU MCU not started")
-        t_us = time.monotonic_ns() // 1000       # sample time: the firmware extrapolates counts
+        t_us = time.monotonic_ns() // 1000 if time_us is None else time_us
         frame = plant_frame(PLANT_IN.pack(PLANT_STEP, enc_a, enc_b, battery_mv, t_us, 0))
         with self._send_lock:
             self._last_in = frame
@@ -374,6 +439,7 @@ class QemuMcu:
                     with self._lock:
                         self._latest = PlantOut(state=state, faults=faults, out_a=out_a, out_b=out_b,
                                                 time_us=t)
+                        self._latest_at = time.monotonic()
                         self._fresh = True
             now = time.monotonic()
             keepalive = now >= next_keepalive

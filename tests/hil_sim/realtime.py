@@ -1,0 +1,136 @@
+"""The HIL run with the MCU firmware in QEMU (`hil_sim run --mcu qemu`): realtime, tier 2.
+
+Same world (course, vehicle dynamics, camera renderer), vehicle computer (InprocComputer: detector,
+controller and the loop's rules talking through firmware.hal.link) and link proxy (link faults) as
+the lockstep run in cli.py, with the STM32F405 image in qemu-system-arm (QemuMcu) instead of the
+host build. QEMU cannot be stepped tick by tick, so the two take turns in slices: QEMU paused over
+QMP (its virtual clock, and with it the MCU's uptime, SysTick and TIM2, stops with the guest), the
+world runs its 1 ms steps up to the MCU's clock (QemuMcu.clock_us(): the newest PLANT_OUT's tick
+time plus the wall time since), the encoder counts go over the plant port stamped with the world's
+time in the MCU's clock, QEMU resumes and the firmware runs in realtime for SLICE_US (by its clock),
+then QEMU pauses and the world applies the newest PLANT_OUT. A simulator slower than realtime (camera
+rendering on a busy host) therefore never makes the MCU see its wheels stand still or its setpoints
+stop: the run is paced, slower than wall-clock time, but consistent. Within a slice the firmware
+runs on its own realtime clock (nothing is stepped), so timing still varies run to run. The report
+adds `rt_lag_ms_p50/p99/max` (world behind the MCU at each catch-up), `rt_pauses`, `rt_paused_s`.
+
+The vehicle program as a process (`--vehicle process`) runs on the simulator's virtual clock
+(lockstep ticks over the sim bridge) and is not wired to the realtime tier: `--mcu qemu` uses the
+in-process computer.
+"""
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+SLICE_US = 4000      # the MCU runs this long (its clock) between two world catch-ups
+
+
+def run_hil_qemu(course, cfg, controller: str, faults, seed: int = 1, progress=None,
+                 workdir: Path | None = None, link: str = "uart") -> tuple[dict, object]:
+    """Drive the course with the firmware in QEMU, in realtime; returns (report, world)."""
+    from tests.hil_sim.cli import MCU_STOPPING, InprocComputer, LinkProxy, UsageError
+    from tests.hil_sim.mcu_runner import build
+    from tests.hil_sim.qemu_runner import BOARD, QemuMcu, missing_tools
+    from tests.hil_sim.world import STEP_US, World
+
+    if link != "uart":
+        raise UsageError("--mcu qemu: QEMU emulates no CAN controller; use --link uart")
+    why = missing_tools()
+    if why:
+        raise UsageError("--mcu qemu: " + why)
+    try:
+        image = build(BOARD)
+    except RuntimeError as exc:
+        lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+        raise UsageError(f"--mcu qemu: cannot build the netduinoplus2 image: {lines[0]}") from None
+    tmp = None
+    if workdir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="ains-hil-qemu-")
+        workdir = Path(tmp.name)
+    world = World(course, cfg, faults, seed=seed, camera=controller != "ir")
+    mcu = QemuMcu(workdir, drive=cfg.drive.type, image=image)
+    proxy = computer = None
+    lags: list[float] = []
+    pauses = 0
+    paused_s = 0.0
+    try:
+        mcu.start()
+        proxy = LinkProxy(mcu.link_path, workdir, faults, seed)
+        computer = InprocComputer(cfg, controller, proxy.path, world, link=link)
+        battery = world.vehicle.plant.battery_mv
+        mcu.send_plant(0, 0, battery)
+        out_a = out_b = 0
+        state = faults_seen = last_faults = 0
+        stop_us = None
+        reason = None
+        deadline = time.monotonic() + 10.0
+        while mcu.clock_us() is None:
+            if time.monotonic() > deadline:
+                raise RuntimeError("no PLANT_OUT from QEMU within 10 s; stderr: " + mcu.stderr_text())
+            time.sleep(0.001)
+        mcu.pause()
+        pauses += 1
+        mcu0 = mcu.clock_us()
+        t = 0
+        while reason is None:
+            # QEMU paused: the world catches up with the MCU's clock (frozen meanwhile)
+            pause_t = time.monotonic()
+            lags.append((mcu.clock_us() - mcu0 - world.t_us) / 1000.0)
+            while world.t_us < mcu.clock_us() - mcu0 and reason is None:
+                world.step(out_a, out_b)
+                t = world.t_us
+                computer.step(world, state)
+                if progress is not None and t % 100_000 == 0:
+                    progress(world)
+                reason = world.finished()
+            proxy.pump_to_mcu(t, 0)
+            mcu.send_plant(*world.vehicle.encoders(), battery, time_us=mcu0 + t)   # sampled at world time
+            mcu.resume()
+            paused_s += time.monotonic() - pause_t
+            # the MCU runs one slice in realtime
+            target = mcu0 + t + SLICE_US
+            limit = time.monotonic() + 5.0
+            while (mcu.clock_us() or 0) < target:
+                proxy.pump_from_mcu(t)
+                if time.monotonic() > limit or not mcu.running():
+                    raise RuntimeError("QEMU stopped running; stderr: " + mcu.stderr_text())
+                time.sleep(0.0002)
+            mcu.pause()
+            pauses += 1
+            time.sleep(0.0005)                       # the last PLANT_OUT before the stop
+            out = mcu.latest()
+            if out is not None:
+                out_a, out_b = out.out_a, out.out_b
+                if out.state != state and out.state == MCU_STOPPING and stop_us is None:
+                    stop_us = t
+                state, last_faults = out.state, out.faults
+                faults_seen |= out.faults
+            proxy.pump_from_mcu(t)
+        world.recorder.end_reason = reason
+        lags.sort()
+        extra = {"mode": "inproc", "controller": controller, "speed_m_s": cfg.loop.speed_m_s,
+                 "mcu": "qemu-realtime", "link": link, "clock": "realtime",
+                 "mcu_faults": int(last_faults), "mcu_faults_seen": int(faults_seen),
+                 "mcu_state": int(state), "link_bytes_to_mcu": proxy.to_mcu,
+                 "mcu_stopping_after_fault_s": (round(stop_us * 1e-6 - world.first_fault_s, 4)
+                                                if stop_us is not None and world.first_fault_s is not None
+                                                else None),
+                 "link_bytes_dropped": proxy.dropped, "link_bytes_corrupted": proxy.corrupted,
+                 "rt_lag_ms_p50": round(statistics.median(lags), 2) if lags else None,
+                 "rt_lag_ms_p99": round(lags[int(0.99 * (len(lags) - 1))], 2) if lags else None,
+                 "rt_lag_ms_max": round(lags[-1], 2) if lags else None,
+                 "rt_pauses": pauses, "rt_paused_s": round(paused_s, 3),
+                 "plant_out_records": mcu.plant_out_count, "plant_in_records": mcu.plant_in_sent,
+                 **computer.stats()}
+        return world.report(extra), world
+    finally:
+        if computer is not None:
+            computer.close()
+        if proxy is not None:
+            proxy.close()
+        mcu.stop()
+        if tmp is not None:
+            tmp.cleanup()
