@@ -42,8 +42,9 @@ from firmware.scheduler import EventRing, Histogram, Scheduler, Task
 log = logging.getLogger("ains")
 _mono = time.monotonic_ns
 
-# ---- the task table: (name, rate Hz (None = the control rate), budget µs) ------------------------
-# The control task's budget is its share of the period; the others are small and run after it.
+# ---- the task table (built in _build_scheduler): rates and budgets ------------------------------
+# The control task runs every tick with a budget of its share of the period; the others are small,
+# run after it when due, and never faster than the control task.
 LINK_HZ = 50.0          # telemetry drain + reconnect: the MCU sends telemetry at 50 Hz
 LOG_HZ = 10.0           # events formatted at most 100 ms after they happened
 CONTROL_BUDGET_FRACTION = 0.6
@@ -94,7 +95,7 @@ class GpioButton:
     cannot exist on a build machine). A libgpiod backend would replace this class only.
     """
 
-    __slots__ = ("number", "active", "fd", "root", "_level_run", "_pressed", "presses")
+    __slots__ = ("number", "active", "fd", "root", "_level_run", "presses")
 
     def __init__(self, number: int, active_low: bool) -> None:
         self.number = number
@@ -102,7 +103,6 @@ class GpioButton:
         self.root = os.environ.get("AINS_GPIO_SYSFS", "/sys/class/gpio")
         self.fd = -1
         self._level_run = 0
-        self._pressed = False
         self.presses = 0
 
     def open(self) -> None:
@@ -226,12 +226,13 @@ class VehicleLoop:
         self._cam_ok = True
         self.link = open_link(cfg.link, now_ns)
         self._link_connected = True
-        # warm the detector and controller on a real frame so their lazy buffers exist now
+        # run the detector and controller once on the (blank) frame buffer: lazy buffers exist now
         for _ in range(3):
             self.controller.update(self.detector.detect(self.frame), self.frame, 0)
         self.controller.reset()
         self._build_scheduler()
         self._set_bridge_state()
+        self.last_frame_ns = self.clock.now_ns()    # frame_timeout_ms counts from here
         log.info("loop: started: camera %s %s %dx%d, link %s %s, controller %s, %s pacing at %g Hz, "
                  "clock %s", cfg.camera.backend, self.camera.device, cfg.camera.width,
                  cfg.camera.height, cfg.link.kind, self.link.port, lp.controller,
