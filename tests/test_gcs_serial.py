@@ -69,3 +69,14 @@ def test_serial_link_with_split_frames_and_junk():
             assert link.stats()["rx_bad_data"] >= 1 and link.stats()["internal_errors"] == 0
     finally:
         peer.close()
+
+
+def test_radio_gone_is_counted_and_the_thread_lives():
+    peer = RadioPeer()
+    cfg = replace(load_config(), "gcs", enabled=True, url=peer.path, baud=57600)
+    with GcsLink(cfg, VehicleDouble()) as link:
+        assert peer.read_until("HEARTBEAT") is not None
+        peer.close()                                  # the radio side of the pty disappears
+        assert wait_until(lambda: link.stats()["io_errors"] >= 1, timeout=5), link.stats()
+        time.sleep(0.5)
+        assert link.alive and link.stats()["internal_errors"] == 0

@@ -55,7 +55,8 @@ class GcsLink:
         self.counters: dict[str, int] = dict.fromkeys((
             "rx_bytes", "rx_datagrams", "rx_messages", "rx_bad_data", "rx_truncated", "unsigned_refused", "badsig_refused",
             "replay_refused", "commands", "commands_denied", "manual_inputs", "manual_timeouts",
-            "params_set", "params_refused", "gcs_failsafes", "tcp_disconnects", "internal_errors"), 0)
+            "params_set", "params_refused", "gcs_failsafes", "tcp_disconnects", "io_errors",
+            "internal_errors"), 0)
         self._conn: Any = None
         self._guard: SignatureGuard | None = None
         self._thread: threading.Thread | None = None
@@ -147,6 +148,12 @@ class GcsLink:
                 wait = min(POLL_S, max(0, min(self._hb_due, self._tel_due) - time.monotonic_ns()) / S)
                 self._receive(wait)
                 self._housekeeping(time.monotonic_ns())
+            except OSError:     # the endpoint failed (serial radio unplugged …): counted, retried
+                self.counters["io_errors"] += 1
+                if self.counters["io_errors"] in (1, 10, 100, 1000):
+                    log.warning("gcs link: %s: I/O error (%d so far)", self.g.url,
+                                self.counters["io_errors"], exc_info=True)
+                time.sleep(0.2)
             except Exception:   # a bug or a vehicle-side error: counted and logged, the link lives on
                 self._internal_error()
                 time.sleep(POLL_S)
