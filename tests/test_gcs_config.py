@@ -89,3 +89,11 @@ def test_config_loader_checks_the_gcs_section(tmp_path, key, value, needle):
 def test_defaults_are_valid():
     g = load_config().gcs
     assert not g.enabled and g.timeout_s == 1.5 and g.failsafe_action == "hold" and g.key_file == ""
+
+
+def test_disabled_link_opens_nothing(tmp_path):
+    cfg, _ = gcs_config(tmp_path, enabled=False)
+    link = GcsLink(cfg, VehicleDouble()).start()
+    assert not link.alive and link.local_address is None
+    link.stop()
+    link.stop()                                   # safe twice

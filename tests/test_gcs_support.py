@@ -81,7 +81,8 @@ class VehicleDouble:
 
 def gcs_config(tmp_path: Path, **gcs: Any) -> tuple[Config, Path]:
     """The defaults plus an overlay enabling the link on a free loopback port, and that overlay."""
-    lines = ["# test overlay", "[gcs]", "enabled = true"]
+    lines = ["# test overlay", "[gcs]"]
+    gcs.setdefault("enabled", True)
     if "url" not in gcs:
         lines.append('url = "udpin:127.0.0.1:0"  # any free port')
     for key, value in gcs.items():

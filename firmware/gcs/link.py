@@ -72,8 +72,12 @@ class GcsLink:
     # ---- lifecycle -------------------------------------------------------------------------------
 
     def start(self) -> "GcsLink":
-        """Open the endpoint (GcsError names the URL on failure) and start the link thread."""
+        """Open the endpoint (GcsError names the URL on failure) and start the link thread.
+        With `[gcs] enabled = false` this does nothing (no socket, no thread)."""
         if self._thread is not None:
+            return self
+        if not self.g.enabled:
+            log.info("gcs link: off ([gcs] enabled = false)")
             return self
         self._conn = open_endpoint(self.g.url, self.g.baud, self.sysid, self.compid)
         if self.key is not None:
