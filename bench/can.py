@@ -7,9 +7,13 @@ arrival bounds "accepted" from above (one-way ~ half of it when both directions 
 `can_setpoint_telemetry_us_*`: until a TELEMETRY (200 Hz) shows the setpoint's seq as `last_seq`
 (adds up to 5 ms of telemetry period). The same figures over the UART link (`uart_*`) for comparison.
 The MCU runs in realtime on this machine; both ends are processes on one host, with ptys between.
+The MCU handles link input at its 1 kHz control tick, so both figures include up to 1 ms of waiting
+for the tick; sends are spread over the tick's phase (a random part of the send period) so the
+percentiles are not a phase-locking artefact.
 """
 from __future__ import annotations
 
+import random
 import tempfile
 import time
 from pathlib import Path
@@ -28,7 +32,7 @@ def _pct(values: list[float], q: float) -> float:
     return round(v[min(len(v) - 1, int(q * len(v)))], 1)
 
 
-def _run(kind: str) -> tuple[list[float], list[float], int]:
+def _run(kind: str) -> tuple[list[float], list[float], int, int]:
     cfg = load_config()
     with tempfile.TemporaryDirectory(prefix="ains-bench-can-") as d:
         with HostMcu(Path(d), clock="realtime", plant=False, can=kind == "can", binary=build("host")) as mcu:
@@ -44,6 +48,8 @@ def _run(kind: str) -> tuple[list[float], list[float], int]:
                 rtt: list[float] = []
                 tel: list[float] = []
                 missed = 0
+                trips = 0
+                rnd = random.Random(1)
                 acked = {"seq": -1, "ns": 0}
 
                 def observe(t, s, p):
@@ -64,21 +70,26 @@ def _run(kind: str) -> tuple[list[float], list[float], int]:
                         link._wait(0.0001)
                     if acked["seq"] != q or not t_tel:
                         missed += 1
+                        if link.telemetry.state == P.STATE_FAULT:   # a stall on a loaded machine
+                            trips += 1                                # tripped the watchdog: re-arm
+                            link.clear_faults()
+                            link.arm()
                     if i >= 20 and acked["seq"] == q and t_tel:           # 20 warm-up rounds
                         rtt.append((acked["ns"] - t0) / 1000.0)
                         tel.append((t_tel - t0) / 1000.0)
-                    time.sleep(PERIOD_S)
+                    time.sleep(PERIOD_S + rnd.uniform(0.0, 0.001))  # every phase of the MCU's 1 ms tick
                 link.disarm()
                 if len(rtt) < SAMPLES // 2:
                     raise RuntimeError("%s: only %d of %d round trips completed" % (kind, len(rtt), SAMPLES))
-                return rtt, tel, missed
+                return rtt, tel, missed, trips
 
 
 def measure() -> dict:
     out: dict[str, object] = {}
     for kind, prefix in (("can", "can"), ("serial", "uart")):
-        rtt, tel, missed = _run(kind)
+        rtt, tel, missed, trips = _run(kind)
         out[prefix + "_setpoint_rounds_missed"] = missed
+        out[prefix + "_bench_watchdog_trips"] = trips
         out[prefix + "_setpoint_latency_us_p50"] = _pct(rtt, 0.50)
         out[prefix + "_setpoint_latency_us_p99"] = _pct(rtt, 0.99)
         out[prefix + "_setpoint_telemetry_us_p50"] = _pct(tel, 0.50)
