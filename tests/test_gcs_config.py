@@ -97,3 +97,37 @@ def test_disabled_link_opens_nothing(tmp_path):
     assert not link.alive and link.local_address is None
     link.stop()
     link.stop()                                   # safe twice
+
+
+def run_check(*args: str):
+    import subprocess
+    import sys
+    from pathlib import Path
+    repo = Path(__file__).resolve().parents[1]
+    return subprocess.run([sys.executable, "-m", "firmware.gcs", *args], cwd=repo,
+                          capture_output=True, text=True, timeout=30)
+
+
+def test_check_command_one_line_for_bad_input(tmp_path):
+    short = tmp_path / "short.key"
+    short.write_bytes(b"abc")
+    _, overlay = gcs_config(tmp_path, key_file=str(short))
+    r = run_check("--overlay", str(overlay))
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "short.key" in r.stderr
+    _, overlay = gcs_config(tmp_path, url="udpin:nowhere")
+    r = run_check("--overlay", str(overlay))
+    assert r.returncode == 1 and "[gcs] url 'udpin:nowhere'" in r.stderr and "Traceback" not in r.stderr
+    overlay = tmp_path / "bad.toml"                 # the loader refuses it: exit 2
+    overlay.write_text("[gcs]\ntimeout_s = -1.0\n")
+    r = run_check("--overlay", str(overlay))
+    assert r.returncode == 2 and "[gcs] timeout_s" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_check_command_reports_what_would_run(tmp_path):
+    key = tmp_path / "k.hex"
+    key.write_text("ab" * 32)
+    _, overlay = gcs_config(tmp_path, key_file=str(key), required=True)
+    r = run_check("--overlay", str(overlay))
+    assert r.returncode == 0, r.stderr
+    assert "signing on" in r.stdout and "20 parameters saved to" in r.stdout and "GCS required" in r.stdout
