@@ -7,6 +7,7 @@ traceback, and nothing runs on a half-valid configuration.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
@@ -216,6 +217,8 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start})") from None
 
 
 def _merge(base: dict, over: dict, origin: dict, path: str, prefix: str = "") -> None:
@@ -260,6 +263,8 @@ def _check_scalar(value: Any, typ: Any, meta: dict, fail) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             fail(f"expected a number, got {value!r}")
         value = float(value)
+        if not math.isfinite(value):  # TOML allows nan and inf; no setting means either
+            fail(f"expected a finite number, got {value!r}")
     elif typ is str:
         if not isinstance(value, str):
             fail(f"expected a string, got {value!r}")
@@ -346,6 +351,20 @@ def _cross_checks(cfg: Config, origin: dict, default_path: str) -> None:
         fail("drive.servo_min_us", f"min {d.servo_min_us} >= max {d.servo_max_us}")
     if cfg.link.reconnect_min_s > cfg.link.reconnect_max_s:
         fail("link.reconnect_min_s", f"min {cfg.link.reconnect_min_s} > max {cfg.link.reconnect_max_s}")
+    # Timing that cannot work: setpoints slower than half the MCU's command timeout trip its
+    # watchdog on every gap; telemetry slower than half the link timeout makes the link flap.
+    period_ms = 1000.0 / cfg.control_rate_hz
+    if period_ms > d.command_timeout_ms / 2:
+        key = "loop.rate_hz" if cfg.loop.rate_hz else "camera.fps"
+        if "drive.command_timeout_ms" in origin and key not in origin:
+            key = "drive.command_timeout_ms"
+        fail(key, f"a {period_ms:.0f} ms control period is more than half of "
+                  f"[drive] command_timeout_ms = {d.command_timeout_ms}")
+    telemetry_ms = 1000.0 / d.telemetry_hz
+    if cfg.link.link_timeout_ms < 2 * telemetry_ms:
+        key = "drive.telemetry_hz" if "drive.telemetry_hz" in origin else "link.link_timeout_ms"
+        fail(key, f"[link] link_timeout_ms = {cfg.link.link_timeout_ms} is less than two telemetry "
+                  f"periods ([drive] telemetry_hz = {d.telemetry_hz})")
 
 
 def load_config(path: str | Path | None = None, overlay: str | Path | None = None) -> Config:

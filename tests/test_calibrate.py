@@ -121,6 +121,18 @@ def test_missing_images_named(tmp_path):
     assert r.returncode == 2 and "nope" in r.stderr
 
 
+def test_wide_hue_spread_takes_every_hue():
+    h = np.random.default_rng(1).integers(0, 180, 5000).astype(np.uint8)
+    st = circular_hue(h, 2.5)
+    assert (st.lo, st.hi) == (0, 179)
+
+
+def test_write_into_a_directory_is_a_clear_error(tmp_path):
+    src = write_frames(tmp_path, "f", [scene((40, 200, 220))])
+    r = run("--images", src, "--auto", "--write", tmp_path, "--figures", tmp_path / "fig")
+    assert r.returncode == 2 and "is a directory" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_fit_range_is_mean_plus_minus_k_sigma():
     px = np.stack([np.full(1000, 30), np.random.default_rng(0).normal(180, 10, 1000).clip(0, 255),
                    np.full(1000, 200)], 1)

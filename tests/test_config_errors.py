@@ -30,6 +30,13 @@ CASES = {
                                    "v = [100, 255]\nhue = 3\n", "[vision.colors.orange] hue",
                                    "unknown key"),
     "section_not_a_table": ("steering = 3\n", "[steering]", "table"),
+    "nan": ("[loop]\nspeed_m_s = nan\n", "[loop] speed_m_s", "finite"),
+    "inf": ("[steering]\noutput_range_deg = [-30.0, inf]\n", "[steering] output_range_deg", "finite"),
+    "rate_too_slow_for_watchdog": ("[loop]\nrate_hz = 3.0\n", "[loop] rate_hz", "command_timeout_ms"),
+    "fps_too_slow_for_watchdog": ("[camera]\nfps = 3\n", "[camera] fps", "command_timeout_ms"),
+    "timeout_too_short_for_rate": ("[drive]\ncommand_timeout_ms = 50\n[loop]\nrate_hz = 0.0\n",
+                                   "[drive] command_timeout_ms", "control period"),
+    "telemetry_too_slow": ("[drive]\ntelemetry_hz = 2\n", "[drive] telemetry_hz", "link_timeout_ms"),
 }
 
 
@@ -51,6 +58,13 @@ def test_bad_toml_names_the_file(tmp_path: Path) -> None:
     bad.write_text("[vision\nmode = \"fast\"\n")
     with pytest.raises(ConfigError, match="broken.toml: not valid TOML"):
         load_config(bad)
+
+
+def test_non_utf8_file_names_the_file(tmp_path: Path) -> None:
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(b"[loop]\n# vitesse \xe9\nspeed_m_s = 0.5\n")
+    with pytest.raises(ConfigError, match="latin1.toml: not UTF-8"):
+        load_config(overlay=bad)
 
 
 def test_missing_overlay_file_names_it(tmp_path: Path) -> None:

@@ -27,6 +27,8 @@ from tools.hsv_stats import HsvRange, fit_range, in_range  # noqa: E402
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm"}
 MAX_FRAMES = 500
+REST_PER_FRAME = 20_000   # non-sample pixels kept per frame: enough for the reject rate, bounded memory
+MIN_ACCEPT = 0.9          # a range that accepts less of its own sample is not written
 
 
 class CalibrationError(Exception):
@@ -117,7 +119,8 @@ def collect(frames: list[np.ndarray], mode: str, region=None, mask_path: Path | 
         m = auto_mask(hsv) if fixed is None else fixed
         sel = m > 0
         inside.append(hsv[sel])
-        outside.append(hsv[~sel])
+        rest = hsv[~sel]
+        outside.append(rest[:: max(1, rest.shape[0] // REST_PER_FRAME)])
     sample = np.concatenate(inside)
     rest = np.concatenate(outside)
     if sample.shape[0] == 0:
@@ -227,8 +230,16 @@ def main(argv: list[str] | None = None) -> int:
         profile = rng.as_profile()
         accepted = float(in_range(sample, profile).mean())
         rejected = float(1.0 - in_range(rest, profile).mean()) if rest.shape[0] else 1.0
+        if args.figures.exists() and not args.figures.is_dir():
+            raise CalibrationError(f"--figures {args.figures}: not a directory")
         figures = save_figures(sample, rng, args.figures, args.name)
         if args.write:
+            if args.write.is_dir():
+                raise CalibrationError(f"--write {args.write}: is a directory, expected a .toml file")
+            if accepted < MIN_ACCEPT:
+                raise CalibrationError(
+                    f"the fitted range accepts only {100 * accepted:.0f}% of the sample (the sample "
+                    f"is not one colour?): not written to {args.write}")
             write_overlay(args.write, args.name, profile)
     except CalibrationError as exc:
         print(f"calibrate: {exc}", file=sys.stderr)

@@ -41,7 +41,9 @@ def circular_hue(h: np.ndarray, k: float) -> ChannelStats:
     r = min(max(math.hypot(c, s), 1e-12), 1.0)
     mean = (math.atan2(s, c) * HUE_PERIOD / (2 * math.pi)) % HUE_PERIOD
     std = math.sqrt(max(-2.0 * math.log(r), 0.0)) * HUE_PERIOD / (2 * math.pi)
-    half = min(k * std, (HUE_PERIOD - 1) / 2)
+    half = k * std
+    if 2 * half >= HUE_PERIOD - 1:  # the bounds would meet round the circle: every hue
+        return ChannelStats(mean, std, 0, HUE_PERIOD - 1)
     lo = int(math.floor(mean - half + EPS)) % HUE_PERIOD
     hi = int(math.ceil(mean + half - EPS)) % HUE_PERIOD
     return ChannelStats(mean, std, lo, hi)
