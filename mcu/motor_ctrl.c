@@ -278,7 +278,10 @@ static void do_param(const proto_frame_t *f, bool set)
         uint32_t bits = proto_get_u32(&f->payload[1]);
         float v;
         memcpy(&v, &bits, sizeof v);
-        status = params_set(id, v, mc.state != ST_DISARMED);
+        /* Only the driving states lock the "not while armed" parameters: in FAULT and ESTOP the
+         * outputs are zero and ARM still needs DISARMED without faults, so the computer can
+         * re-configure a faulted MCU before it clears and arms again. */
+        status = params_set(id, v, mc.state == ST_ARMED || mc.state == ST_STOPPING);
     } else if (!params_known(id)) {
         status = PARAM_UNKNOWN_ID;
     }

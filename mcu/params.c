@@ -61,11 +61,14 @@ uint8_t params_set(uint8_t id, float value, bool armed)
     if (!isfinite(value)) {
         return PARAM_BAD_VALUE;
     }
-    if (armed && !d->while_armed) {
-        return PARAM_ARMED;
-    }
     if (d->integer) {
         value = floorf(value + 0.5f);
+    }
+    if (value == values[id]) {
+        return PARAM_OK;   /* no change: accepted in every state (a re-sent configuration) */
+    }
+    if (armed && !d->while_armed) {
+        return PARAM_ARMED;
     }
     if (value < d->lo || value > d->hi) {
         return PARAM_OUT_OF_RANGE;

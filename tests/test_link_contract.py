@@ -243,6 +243,21 @@ def test_watchdog_trips_when_the_host_stops_sending(link):
     assert link.telemetry.faults == 0
 
 
+def test_configure_a_faulted_mcu(link):
+    # a watchdog trip leaves the MCU in FAULT; the computer must be able to configure it again
+    # (every parameter, the "not while armed" ones included) before CLEAR_FAULTS and ARM
+    link.configure(CFG.drive, 5.0)
+    link.arm()
+    pump(link, lambda: link.telemetry.state == P.STATE_ARMED, sending=lambda: link.send_setpoint(100, 0))
+    pump(link, lambda: link.telemetry.state == P.STATE_FAULT, timeout_s=5.0)   # stopped sending
+    drive = replace(CFG, "drive", track_m=0.2, wheel_base_m=0.3).drive
+    link.configure(drive, 5.0)
+    assert link.read_param(P.P_TRACK_MM, 5.0) == 200.0
+    assert link.read_param(P.P_WHEEL_BASE_MM, 5.0) == 300.0
+    link.clear_faults()
+    pump(link, lambda: link.telemetry.state == P.STATE_DISARMED)
+
+
 def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
     clock = time.monotonic_ns
     first = HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can", binary=binary).start()

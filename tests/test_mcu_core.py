@@ -663,6 +663,29 @@ def test_param_refused_while_armed(core, pid):
     assert core.param(P.P_ACCEL, 2500).status == P.ACK_OK       # allowed while armed
 
 
+@pytest.mark.parametrize("state", [ST_FAULT, ST_ESTOP])
+def test_param_not_while_armed_settable_in_fault_and_estop(core, state):
+    # outputs are zero there and ARM needs DISARMED without faults: a faulted MCU can be
+    # re-configured before CLEAR_FAULTS (otherwise the vehicle never recovers)
+    reach(core, state)
+    assert core.param(P.P_TRACK_MM, 150).status == P.ACK_OK
+    assert core.param(P.P_SERVO_MAX_US, 2100).status == P.ACK_OK
+    assert core.param(P.P_DRIVE_TYPE, 1).status == P.ACK_OK
+    assert core.param(P.P_TRACK_MM).value == 150.0
+    assert core.state == state and core.outputs() == (0, 0)
+
+
+@pytest.mark.parametrize("state", [ST_ARMED, ST_STOPPING])
+def test_param_unchanged_value_accepted_while_driving(core, state):
+    reach(core, state)
+    ack = core.param(P.P_TRACK_MM, 140.0)           # the value it already has
+    assert ack.status == P.ACK_OK and ack.value == 140.0
+    ack = core.param(P.P_SERVO_MIN_US, 1000.3)      # rounds to the current value
+    assert ack.status == P.ACK_OK and ack.value == 1000.0
+    ack = core.param(P.P_TRACK_MM, 141.0)
+    assert ack.status == P.ACK_ARMED and ack.value == 140.0
+
+
 def test_telemetry_rate_follows_param(core):
     core.run(1000)
     assert sum(1 for f in core.frames() if f[0] == P.TELEMETRY) == 50
