@@ -167,7 +167,7 @@ def test_follow_line_lost_recover_and_stop(tmp_path, mcu):
 
 
 def test_camera_loss_faults_with_zero_speed_then_reopens(tmp_path, mcu):
-    frames = make_frames(tmp_path / "f", "L" * 30)                # 1 s, then it stops
+    frames = make_frames(tmp_path / "f", "L" * 60)                # 2 s, then it stops
     cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, camera={"replay_loop": False})
     lp = LoopProc(cfg, "--max-ticks", "2000")
     try:
@@ -444,3 +444,28 @@ def test_arm_button_that_cannot_be_used_is_named(tmp_path, mcu):
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "[loop] arm_gpio 23: cannot use" in lines[0], r.stderr
+
+
+def test_camera_reopen_backs_off_while_the_camera_is_missing(tmp_path, mcu):
+    # 2 s of frames per (re)open: enough for the auto-arm retry (1 s) after the fault clears
+    frames = make_frames(tmp_path / "f", "L" * 60)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, camera={"replay_loop": False})
+    lp = LoopProc(cfg, "--max-ticks", "3000")
+    hidden = tmp_path / "hidden"
+    try:
+        lp.wait_for(" -> FOLLOWING")
+        frames.rename(hidden)                                     # the camera is unplugged
+        i = lp.wait_for("no frame for")
+        k = lp.wait_for("next try in 800 ms", after=i)
+        delays = [int(ln.split("next try in ")[1].split(" ms")[0]) for ln in lp.lines[i:k + 1]
+                  if "next try in" in ln]
+        assert delays == [200, 400, 800], delays                  # doubling from 100 ms
+        assert str(frames) in lp.lines[k]                         # names the device
+        hidden.rename(frames)                                     # plugged back in
+        j = lp.wait_for("reopened", after=k)
+        lp.wait_for(" -> FOLLOWING", after=j)
+    finally:
+        if hidden.exists():
+            hidden.rename(frames)
+        lp.proc.send_signal(signal.SIGTERM)
+    assert lp.finish() == 0, lp.log()
