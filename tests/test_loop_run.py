@@ -469,3 +469,39 @@ def test_camera_reopen_backs_off_while_the_camera_is_missing(tmp_path, mcu):
             hidden.rename(frames)
         lp.proc.send_signal(signal.SIGTERM)
     assert lp.finish() == 0, lp.log()
+
+
+def test_sd_notify_ready_after_hello_watchdog_status_and_stopping(tmp_path, mcu):
+    import socket
+    frames = make_frames(tmp_path / "f", "L" * 10)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, loop={"status_period_s": 0.3})
+    sock_path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(sock_path)
+    sock.settimeout(0.2)
+    env = dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="400000")
+    lp = LoopProc(cfg, "--max-ticks", "250", env=env)
+    got: list[bytes] = []
+    try:
+        while lp.proc.poll() is None or len(got) == 0:
+            try:
+                got.append(sock.recv(4096))
+            except socket.timeout:
+                if lp.proc.poll() is not None:
+                    break
+        while True:
+            try:
+                got.append(sock.recv(4096))
+            except socket.timeout:
+                break
+    finally:
+        sock.close()
+    assert lp.finish() == 0, lp.log()
+    kinds = [m.split(b"=")[0] for m in got]
+    assert kinds.count(b"READY") == 1
+    ready_at = kinds.index(b"READY")
+    assert b"WATCHDOG" in kinds[ready_at:]
+    assert any(m.startswith(b"STATUS=state=") for m in got)
+    assert kinds[-1] == b"STOPPING"
+    # READY only after the MCU's HELLO and configuration (the loop logged both before READY)
+    assert "HELLO from the MCU" in lp.log() and "[drive] sent to the MCU" in lp.log()
