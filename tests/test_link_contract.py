@@ -132,6 +132,17 @@ def test_configure_sets_every_drive_parameter(link):
     assert link.read_param(P.P_TRACK_MM, 5.0) == 200.0
 
 
+@pytest.mark.parametrize("ranges", [((1000, 1200), (1300, 1600)), ((1300, 1600), (1000, 1200)),
+                                    ((1000, 2000), (1100, 1900))])
+def test_configure_moves_the_servo_range(link, ranges):
+    # the MCU refuses a minimum at or above its current maximum (and vice versa) at every step
+    for lo, hi in ranges:
+        drive = replace(CFG, "drive", servo_min_us=lo, servo_max_us=hi).drive
+        link.configure(drive, 5.0)
+        assert link.read_param(P.P_SERVO_MIN_US, 5.0) == lo
+        assert link.read_param(P.P_SERVO_MAX_US, 5.0) == hi
+
+
 def test_refused_parameter_names_parameter_and_status(link):
     with pytest.raises(LinkError, match="cmd_timeout_ms.*OUT_OF_RANGE"):
         link.write_param(P.P_CMD_TIMEOUT_MS, 5000, 5.0)

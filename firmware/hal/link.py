@@ -386,8 +386,18 @@ class Link:
         return ack.value
 
     def configure(self, drive, timeout_s: float) -> None:
-        """Send every `[drive]` value (P.params_from_drive) with PARAM_SET, each acknowledged."""
-        for pid, value in P.params_from_drive(drive):
+        """Send every `[drive]` value (P.params_from_drive) with PARAM_SET, each acknowledged.
+
+        The MCU keeps servo_min_us < servo_max_us at every step, so a range moved up past the
+        current maximum is written maximum first (the minimum would cross it otherwise).
+        """
+        params = P.params_from_drive(drive)
+        ids = [pid for pid, _ in params]
+        if P.P_SERVO_MIN_US in ids and P.P_SERVO_MAX_US in ids:
+            i, j = ids.index(P.P_SERVO_MIN_US), ids.index(P.P_SERVO_MAX_US)
+            if params[i][1] >= self.read_param(P.P_SERVO_MAX_US, timeout_s):
+                params[i], params[j] = params[j], params[i]
+        for pid, value in params:
             self.write_param(pid, value, timeout_s)
 
     def __repr__(self) -> str:
