@@ -1,4 +1,6 @@
-"""Closed loop in direct mode (world + LineDetector + controller + the Python MCU model)."""
+"""Closed loop in direct mode (world + LineDetector + controller + the Python MCU model).
+
+The default course at 2 m/s is checked through the full HIL run in test_hil_full.py."""
 import pytest
 
 from firmware.config import load_config, replace
@@ -40,11 +42,3 @@ def test_two_runs_give_the_same_report():
     assert a == b
     assert a["completed"]
 
-
-def test_ains_completes_the_default_course_at_2_m_s():
-    rep = run("default.json", "ains", 2.0)
-    assert rep["completed"], rep
-    assert rep["top_speed_m_s"] > 1.9
-    assert rep["line_lost_events"] == 0
-    assert rep["rms_cte_m"] <= 0.015
-    assert rep["slide_s"] == 0.0
