@@ -77,6 +77,13 @@ void proto_decoder_reset(proto_decoder_t *d)
  * -2 when the result would not fit. Never writes past cap. */
 static int cobs_decode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap)
 {
+    /* Every code byte's bounds first: malformed COBS is the verdict before "too long" (the check
+     * order of docs/protocol.md), even when an earlier block already fills the buffer. */
+    for (size_t i = 0; i < n; i += src[i]) {
+        if (src[i] == 0u || src[i] > n - i) {
+            return -1;
+        }
+    }
     size_t in = 0;
     size_t out = 0;
     while (in < n) {

@@ -175,6 +175,8 @@ def vectors():
     # ---- cobs
     v.append(("code byte points past the end", "cobs", bytes([0x05, 0x01, 0x02, 0x00])))
     v.append(("SETPOINT cut short before its delimiter", "cobs", sp[:5] + b"\x00"))
+    v.append(("a 70-byte block (fills the content buffer), then a code byte past the end", "cobs",
+              bytes([0x47] + [0x11] * 70 + [0x05, 0x00])))
     v.append(("last code byte points past the end", "cobs",
               bytes([0x03, 0x01, 0x02, 0x09, 0xAA, 0x00])))
     # ---- version
