@@ -446,3 +446,34 @@ def test_link_drives_the_c_core_over_virtual_can(lib, channel):
     finally:
         link.close()
         br.close()
+
+
+def test_random_frames_each_counted_once_and_outputs_safe(core, lib):
+    """20 000 random frames for node 1 and its neighbours: every frame addressed to node 1 lands in
+    exactly one of frames_ok / length_errors / unknown_types, the others in none; outputs are zero
+    whenever the MCU is not driving."""
+    rnd = random.Random(4)
+    t0 = core.telemetry()
+    ours = 0
+    for i in range(20_000):
+        node = rnd.choice([1, 1, 1, 2, 0, 15])
+        msg = rnd.choice(list(M.CMD_DLC) * 3 + list(range(32)))
+        dlc = M.CMD_DLC.get(msg, 2) if rnd.random() < 0.7 else rnd.randrange(9)
+        if msg == P.ENTER_BOOTLOADER and dlc == 6:
+            dlc = 5                                   # (a valid one would end the test board's run)
+        data = bytes(rnd.randrange(256) for _ in range(dlc))
+        ext = rnd.random() < 0.05
+        core.push(M.can_id(node, msg) | (0x80000000 if ext else 0), data)
+        ours += node == NODE and not ext
+        if i % 50 == 49:
+            core.run(1)
+            if core.state not in (ST_ARMED, ST_STOPPING):
+                assert (lib.tb_out(0), lib.tb_out(1)) == (0, 0), i
+    core.cmd(P.PARAM_SET, P.param_set_payload(P.P_TELEMETRY_HZ, 200))   # random PARAM_SETs may
+    ours += 1                                                            # have slowed telemetry
+    core.run(1)
+    core.messages.clear()
+    t = core.telemetry()
+    counted = ((t.frames_ok - t0.frames_ok) + (t.length_errors - t0.length_errors)
+               + (t.unknown_types - t0.unknown_types))
+    assert counted == ours
