@@ -69,6 +69,13 @@ def test_modes_and_unsupported_commands(rig):
     assert gcs.text(lambda t: "unknown mode 7" in t) is not None
     gcs.command(mav.MAV_CMD_NAV_TAKEOFF)
     assert gcs.ack(mav.MAV_CMD_NAV_TAKEOFF).result == mav.MAV_RESULT_UNSUPPORTED
+    gcs.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    av = gcs.recv("AUTOPILOT_VERSION", timeout=3)              # sent before its ACK
+    assert av is not None and av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    assert gcs.ack(mav.MAV_CMD_REQUEST_MESSAGE).result == mav.MAV_RESULT_ACCEPTED
+    gcs.m.mav.mission_request_list_send(1, 1, mav.MAV_MISSION_TYPE_FENCE)   # what QGC asks on connect
+    mc = gcs.recv("MISSION_COUNT", timeout=3)
+    assert mc is not None and mc.count == 0 and mc.mission_type == mav.MAV_MISSION_TYPE_FENCE
     n = len(vehicle.calls)
     gcs.m.mav.command_long_send(42, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
     assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM, timeout=1.0) is None   # another system's

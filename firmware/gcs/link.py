@@ -66,7 +66,7 @@ class GcsLink:
             "COMMAND_INT": self._on_command_int, "SET_MODE": self._on_set_mode,
             "MANUAL_CONTROL": self._on_manual, "PARAM_REQUEST_LIST": self._on_param_list,
             "PARAM_REQUEST_READ": self._on_param_read, "PARAM_SET": self._on_param_set,
-            "SETUP_SIGNING": self._on_setup_signing,
+            "SETUP_SIGNING": self._on_setup_signing, "MISSION_REQUEST_LIST": self._on_mission_list,
         }
 
     # ---- lifecycle -------------------------------------------------------------------------------
@@ -388,6 +388,12 @@ class GcsLink:
     def _send_param(self, i: int) -> None:
         self._conn.mav.param_value_send(self.params.ids[i].encode("ascii"), self.params.value(i),
                                         mav.MAV_PARAM_TYPE_REAL32, len(self.params), i)
+
+    def _on_mission_list(self, m: Any) -> None:
+        # no missions, fences or rally points: say so at once, or QGC retries and warns on connect
+        if self._for_us(m.target_system, m.target_component):
+            self._conn.mav.mission_count_send(m.get_srcSystem(), m.get_srcComponent(), 0,
+                                              getattr(m, "mission_type", 0))
 
     def _on_setup_signing(self, m: Any) -> None:
         if self._for_us(m.target_system, m.target_component):
