@@ -32,6 +32,7 @@ typedef struct {
     float target_v;            /* mm/s, clamped */
     float target_kappa;        /* 1/mm */
     float v_cmd;               /* rate-limited speed, mm/s */
+    float wheel_tgt[2];        /* differential: rate-limited wheel speed targets, mm/s */
     float meas[2];             /* measured wheel speeds, mm/s */
     ctl_pi_t pi[2];
     ctl_speed_t spd[2];
@@ -169,6 +170,8 @@ static void outputs_zero(void)
 {
     mc.v_cmd = 0.0f;
     mc.target_v = 0.0f;
+    mc.wheel_tgt[0] = 0.0f;
+    mc.wheel_tgt[1] = 0.0f;
     mc.pi[0].integ = 0.0f;
     mc.pi[1].integ = 0.0f;
     mc.out_a = 0;
@@ -238,6 +241,8 @@ static void do_arm(void)
     mc.target_v = 0.0f;
     mc.target_kappa = 0.0f;
     mc.v_cmd = 0.0f;
+    mc.wheel_tgt[0] = 0.0f;
+    mc.wheel_tgt[1] = 0.0f;
     mc.pi[0].integ = 0.0f;
     mc.pi[1].integ = 0.0f;
 }
@@ -365,7 +370,8 @@ void mc_poll(void)
 
 /* ---- control tick ------------------------------------------------------------------------- */
 
-static void drive_outputs(bool driving)
+/* decel: the deceleration limit in force (decel, or failsafe_decel while stopping on a fault). */
+static void drive_outputs(bool driving, float decel)
 {
     if (!driving) {
         outputs_zero();
@@ -383,6 +389,20 @@ static void drive_outputs(bool driving)
         float tl;
         float tr;
         ctl_mix_diff(mc.v_cmd, mc.target_kappa, params_get(P_TRACK_MM), &tl, &tr);
+        /* Neither wheel beyond max_speed: slow both (the curvature stays); then each wheel target
+         * through the same accel/decel limits as v, so a curvature step cannot reverse the inner
+         * wheel or jump the outer one within a tick. */
+        float vmax = params_get(P_MAX_SPEED_MM_S);
+        float big = fabsf(tl) > fabsf(tr) ? fabsf(tl) : fabsf(tr);
+        if (big > vmax) {
+            tl *= vmax / big;
+            tr *= vmax / big;
+        }
+        float acc = params_get(P_ACCEL);
+        mc.wheel_tgt[0] = ctl_ramp(mc.wheel_tgt[0], tl, acc, decel, TICK_S);
+        mc.wheel_tgt[1] = ctl_ramp(mc.wheel_tgt[1], tr, acc, decel, TICK_S);
+        tl = mc.wheel_tgt[0];
+        tr = mc.wheel_tgt[1];
         float kp = params_get(P_WHEEL_KP);
         float ki = params_get(P_WHEEL_KI);
         float limit = CTL_DUTY_MAX - db;
@@ -390,6 +410,8 @@ static void drive_outputs(bool driving)
             /* Standing still on purpose: no creeping through the dead-band. */
             mc.pi[0].integ = 0.0f;
             mc.pi[1].integ = 0.0f;
+            mc.wheel_tgt[0] = 0.0f;
+            mc.wheel_tgt[1] = 0.0f;
             mc.out_a = 0;
             mc.out_b = 0;
         } else {
@@ -436,11 +458,12 @@ void mc_tick(void)
     }
 
     bool driving = false;
+    float dec = params_get(P_DECEL);
     if (mc.state == ST_ARMED) {
         mc.v_cmd = ctl_ramp(mc.v_cmd, mc.target_v, params_get(P_ACCEL), params_get(P_DECEL), TICK_S);
         driving = true;
     } else if (mc.state == ST_STOPPING) {
-        float dec = params_get(mc.stop_reason == STOP_FAULT ? P_FAILSAFE_DECEL : P_DECEL);
+        dec = params_get(mc.stop_reason == STOP_FAULT ? P_FAILSAFE_DECEL : P_DECEL);
         mc.v_cmd = ctl_ramp(mc.v_cmd, 0.0f, dec, dec, TICK_S);
         if (mc.v_cmd == 0.0f) {
             mc.state = mc.stop_reason == STOP_FAULT ? ST_FAULT : ST_DISARMED;
@@ -448,7 +471,7 @@ void mc_tick(void)
             driving = true;
         }
     }
-    drive_outputs(driving);
+    drive_outputs(driving, dec);
 
     hal_iwdg_kick();
 
@@ -512,6 +535,7 @@ void mc_shutdown(void)
 uint8_t mc_state(void) { return mc.state; }
 uint16_t mc_faults(void) { return mc.faults; }
 float mc_speed_cmd(void) { return mc.v_cmd; }
+float mc_wheel_target(uint8_t side) { return side < 2u ? mc.wheel_tgt[side] : 0.0f; }
 uint32_t mc_refused(void) { return mc.refused; }
 uint32_t mc_tx_dropped(void) { return mc.tx_dropped; }
 

@@ -48,6 +48,7 @@ uint8_t mc_state(void);
 uint16_t mc_faults(void);
 void mc_outputs(int16_t *out_a, int16_t *out_b);
 float mc_speed_cmd(void);   /* the rate-limited speed command, mm/s */
+float mc_wheel_target(uint8_t side);   /* differential: rate-limited wheel target, mm/s (0 left) */
 uint32_t mc_refused(void);  /* commands refused (ARM with faults, ENTER_BOOTLOADER not allowed) */
 uint32_t mc_tx_dropped(void);
 

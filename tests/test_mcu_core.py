@@ -26,6 +26,8 @@ class Core:
     def __init__(self) -> None:
         lib = ctypes.CDLL(str(build(LIB_TARGET)))
         lib.mc_speed_cmd.restype = ctypes.c_float
+        lib.mc_wheel_target.restype = ctypes.c_float
+        lib.mc_wheel_target.argtypes = [ctypes.c_uint8]
         lib.mc_faults.restype = ctypes.c_uint16
         lib.mc_state.restype = ctypes.c_uint8
         lib.tb_out.restype = ctypes.c_int16
@@ -478,6 +480,42 @@ def test_differential_turn_through_the_core(core):
         core.run(10)
     a, b = core.outputs()
     assert 0 < a < b                               # encoders stand still: both integrate, right faster
+
+
+def wheel_targets(core: Core) -> tuple[float, float]:
+    return core.lib.mc_wheel_target(0), core.lib.mc_wheel_target(1)
+
+
+def test_differential_curvature_step_is_rate_limited(core):
+    core.arm()
+    core.hold(1000, 400)                           # 3 mm/s per ms: at 1000 mm/s after 334 ms
+    assert wheel_targets(core) == (pytest.approx(1000.0), pytest.approx(1000.0))
+    core.setpoint(1000, 20000)                     # 20 /m: unlimited, left -400, right 2400 mm/s
+    core.run(1)
+    left, right = wheel_targets(core)
+    assert left == pytest.approx(995.0, abs=0.01)  # decel 5000 mm/s^2: 5 mm/s in one tick
+    assert right == pytest.approx(1003.0, abs=0.01)    # accel 3000 mm/s^2: 3 mm/s
+    prev = (left, right)
+    for _ in range(100):
+        core.setpoint(1000, 20000)
+        core.run(1)
+        left, right = wheel_targets(core)
+        assert prev[0] - 5.001 <= left <= prev[0] and prev[1] <= right <= prev[1] + 3.001
+        prev = (left, right)
+    assert left > 0                                # the inner wheel has not reversed yet
+
+
+def test_differential_wheels_capped_at_max_speed(core):
+    assert core.param(P.P_MAX_SPEED_MM_S, 1500).status == P.ACK_OK
+    core.arm()
+    core.hold(1500, 3000, curvature=5000)          # 5 /m: unscaled left 975, right 2025 mm/s
+    left, right = wheel_targets(core)
+    assert right == pytest.approx(1500.0, abs=0.01)        # the outer wheel at max_speed
+    assert left == pytest.approx(1500.0 * 0.65 / 1.35, abs=0.01)   # same curvature, v scaled
+    core.hold(-1500, 3000, curvature=-5000)        # reverse, turning right: left is the outer wheel
+    left, right = wheel_targets(core)
+    assert left == pytest.approx(-1500.0, abs=0.01)
+    assert max(abs(left), abs(right)) <= 1500.0
 
 
 def test_ackermann_mixer_and_pulses():
