@@ -106,7 +106,8 @@ ACK_NAMES = {0: "OK", 1: "UNKNOWN_ID", 2: "OUT_OF_RANGE", 3: "ARMED", 4: "BAD_VA
 
 
 class Param:
-    """One row of the parameter table: id, name, unit, default, range, settable while armed."""
+    """One row of the parameter table: id, name, unit, default, range, settable while armed
+    (ARMED/STOPPING), rounded to an integer. Mirror of mcu/params.c (a ctypes test compares)."""
     __slots__ = ("id", "name", "unit", "default", "lo", "hi", "while_armed", "integer")
 
     def __init__(self, pid: int, name: str, unit: str, default: float, lo: float, hi: float,
@@ -120,14 +121,14 @@ class Param:
 
 PARAMS: dict[int, Param] = {p.id: p for p in (
     Param(1, "cmd_timeout_ms", "ms", 250, 50, 1000, True, True),
-    Param(2, "accel", "mm/s^2", 3000, 100, 20000, True, True),
-    Param(3, "decel", "mm/s^2", 5000, 100, 20000, True, True),
-    Param(4, "failsafe_decel", "mm/s^2", 6000, 100, 20000, True, True),
+    Param(2, "accel", "mm/s^2", 3000, 100, 20000, True, False),
+    Param(3, "decel", "mm/s^2", 5000, 100, 20000, True, False),
+    Param(4, "failsafe_decel", "mm/s^2", 6000, 100, 20000, True, False),
     Param(5, "wheel_kp", "permille duty per mm/s", 0.8, 0, 100, True, False),
     Param(6, "wheel_ki", "permille duty per mm/s*s", 8.0, 0, 1000, True, False),
-    Param(7, "wheel_base_mm", "mm", 160, 20, 2000, False, True),
-    Param(8, "track_mm", "mm", 140, 20, 2000, False, True),
-    Param(9, "ticks_per_m", "ticks/m", 4000, 10, 1000000, False, True),
+    Param(7, "wheel_base_mm", "mm", 160, 20, 2000, False, False),
+    Param(8, "track_mm", "mm", 140, 20, 2000, False, False),
+    Param(9, "ticks_per_m", "ticks/m", 4000, 10, 1000000, False, False),
     Param(10, "deadband_permille", "permille duty", 60, 0, 500, True, True),
     Param(11, "servo_min_us", "us", 1000, 500, 2500, False, True),
     Param(12, "servo_max_us", "us", 2000, 500, 2500, False, True),
@@ -676,13 +677,51 @@ def fault_names(bits: int) -> str:
     return "|".join(names) or "-"
 
 
-def check_param(pid: int, value: float) -> int:
-    """The PARAM_ACK status the MCU would give to PARAM_SET(pid, value) (ignoring the armed rule)."""
+_F32 = struct.Struct("<f")
+
+
+def _f32(x: float) -> float:
+    """x rounded to float32, as the wire and the MCU hold it."""
+    return _F32.unpack(_F32.pack(x))[0]
+
+
+def param_value(pid: int, value: float) -> float:
+    """The value the MCU stores for PARAM_SET(pid, value) if accepted: float32, integer parameters
+    rounded half up in float32 (mcu/params.c: floorf(value + 0.5f))."""
+    v = _f32(value)
+    p = PARAMS.get(pid)
+    if p is not None and p.integer and math.isfinite(v):
+        v = float(math.floor(_f32(v + 0.5)))
+    return v
+
+
+def check_param(pid: int, value: float, values: dict[int, float] | None = None,
+                armed: bool = False) -> int:
+    """The PARAM_ACK status the MCU would give to PARAM_SET(pid, value), as mcu/params.c decides it.
+
+    `values`: the MCU's current values by id (missing ids: the defaults), for the unchanged-value
+    rule and the servo ordering; `armed`: the MCU is ARMED or STOPPING.
+    """
     p = PARAMS.get(pid)
     if p is None:
         return ACK_UNKNOWN_ID
-    if math.isnan(value) or math.isinf(value):
-        return ACK_BAD_VALUE
-    if value < p.lo or value > p.hi:
+    try:
+        if not math.isfinite(_f32(value)):
+            return ACK_BAD_VALUE
+    except OverflowError:
+        return ACK_BAD_VALUE                 # beyond float32: the wire would carry infinity
+
+    def cur(i: int) -> float:
+        return float(values[i]) if values is not None and i in values else float(PARAMS[i].default)
+
+    v = param_value(pid, value)
+    if v == _f32(cur(pid)):
+        return ACK_OK
+    if armed and not p.while_armed:
+        return ACK_ARMED
+    if v < p.lo or v > p.hi:
+        return ACK_OUT_OF_RANGE
+    if ((pid == P_SERVO_MIN_US and v >= cur(P_SERVO_MAX_US))
+            or (pid == P_SERVO_MAX_US and v <= cur(P_SERVO_MIN_US))):
         return ACK_OUT_OF_RANGE
     return ACK_OK

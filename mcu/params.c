@@ -47,6 +47,19 @@ bool params_known(uint8_t id)
     return id >= 1u && id < (uint8_t)P_COUNT;
 }
 
+bool params_info(uint8_t id, float *def, float *lo, float *hi, bool *integer, bool *while_armed)
+{
+    if (!params_known(id)) {
+        return false;
+    }
+    *def = defs[id].def;
+    *lo = defs[id].lo;
+    *hi = defs[id].hi;
+    *integer = defs[id].integer;
+    *while_armed = defs[id].while_armed;
+    return true;
+}
+
 float params_get(uint8_t id)
 {
     return params_known(id) ? values[id] : 0.0f;

@@ -685,6 +685,47 @@ def test_servo_end_stops_cannot_cross(core):
     assert core.param(P.P_SERVO_MIN_US, 2000).status == P.ACK_OK
 
 
+def test_param_table_matches_python():
+    # firmware/protocol.py PARAMS is a mirror of mcu/params.c: every row, every column
+    c = Core()
+    lib = c.lib
+    f, b = ctypes.c_float, ctypes.c_bool
+    lib.params_info.argtypes = [ctypes.c_uint8] + [ctypes.POINTER(f)] * 3 + [ctypes.POINTER(b)] * 2
+    lib.params_info.restype = ctypes.c_bool
+    d, lo, hi, integer, armed = f(), f(), f(), b(), b()
+    args = [ctypes.byref(x) for x in (d, lo, hi, integer, armed)]
+    assert not lib.params_info(0, *args) and not lib.params_info(19, *args)
+    for pid in range(1, 19):
+        assert lib.params_info(pid, *args), pid
+        p = P.PARAMS[pid]
+        assert d.value == pytest.approx(p.default, rel=1e-7), p.name
+        assert (lo.value, hi.value) == (p.lo, p.hi), p.name
+        assert (integer.value, armed.value) == (p.integer, p.while_armed), p.name
+
+
+@pytest.mark.parametrize("pid", range(1, 19))
+def test_check_param_predicts_the_mcu(core, pid):
+    # check_param and param_value give the MCU's status and stored value for the same request
+    p = P.PARAMS[pid]
+    span = p.hi - p.lo
+    values = {p.lo - 1, p.lo - 0.5, p.lo - 0.4, p.lo, p.lo + 0.49999997, p.lo + 0.5, p.lo + 0.25 * span + 0.5,
+              p.hi - 0.5, p.hi, p.hi + 0.4, p.hi + 0.5, p.default, p.default + 0.5, math.nan}
+    if pid in (P.P_SERVO_MIN_US, P.P_SERVO_MAX_US):
+        values |= {1999.6, 2000.0, 1000.0, 1000.4, 999.5}
+    for v in sorted(values, key=lambda x: (math.isnan(x), x)):
+        core.boot()
+        want = P.check_param(pid, v)
+        ack = core.param(pid, v)
+        assert ack.status == want, (p.name, v)
+        if want == P.ACK_OK:
+            assert ack.value == P.param_value(pid, v), (p.name, v)
+    core.boot()
+    core.arm()
+    cur = {pid: core.param(pid).value}
+    for v in (p.default, p.default + 1.0):
+        assert core.param(pid, v).status == P.check_param(pid, v, cur, armed=True), (p.name, v)
+
+
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
 def test_param_bad_value(core, value):
     ack = core.param(P.P_ACCEL, value)
