@@ -173,11 +173,8 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
         if mcu != "host":
             raise UsageError(f"--mcu {mcu}: only the host build is wired into the simulator so far "
                              "(QEMU and real boards are later issues)")
-        if clock != "lockstep":
-            raise UsageError("--clock realtime: only lockstep is wired in so far (realtime needs QEMU "
-                             "or a real board)")
         rep, world = run_hil(course, cfg, controller, faults, mode=mode, gcs=gcs, seed=seed,
-                             progress=progress, workdir=workdir, link=link)
+                             progress=progress, workdir=workdir, link=link, clock=clock)
     rep["wall_s"] = round(time.monotonic() - t0, 3)
     return rep, world
 
@@ -393,7 +390,7 @@ class LoopProcess:
     virtual time go through the sim bridge, its setpoints through the link proxy to the MCU."""
 
     def __init__(self, cfg, controller: str, port: Path, workdir: Path, world, gcs: str | None,
-                 link: str = "uart") -> None:
+                 link: str = "uart", realtime: bool = False) -> None:
         import os
         import subprocess
         from firmware.hal.sim_shm import SimBridge
@@ -403,11 +400,12 @@ class LoopProcess:
         self.bridge = SimBridge.create(self.shm_path, cfg.camera.width, cfg.camera.height)
         tables = {
             "camera": {"backend": "sim", "device": str(self.shm_path)},
-            "loop": {"clock": "sim", "auto_arm": True, "controller": controller,
-                     "speed_m_s": cfg.loop.speed_m_s},
+            # realtime: the loop's own monotonic clock, a tick per arriving frame (as on the vehicle)
+            "loop": {"clock": "monotonic", "pacing": "camera"} if realtime else {"clock": "sim"},
             "link": link_keys(link, port),
             "vision": {"track": cfg.vision.track, "detect": list(cfg.vision.detect)},
         }
+        tables["loop"].update({"auto_arm": True, "controller": controller, "speed_m_s": cfg.loop.speed_m_s})
         if gcs:
             tables["gcs"] = {"enabled": True, "url": gcs}
         self.overlay = workdir / "vehicle_overlay.toml"
@@ -438,6 +436,8 @@ class LoopProcess:
         self.ticks = 0
         self._waiting = 0
         self._blocked = False
+        self.realtime = realtime
+        self.wall0_ns = 0             # realtime: monotonic time of virtual time 0
 
     def log_tail(self, n: int = 1200) -> str:
         try:
@@ -478,6 +478,14 @@ class LoopProcess:
         t = world.t_us
         if mcu_state != MCU_ARMED and world.recorder.moving_since is None:
             world.armed_us = t
+        if self.realtime:
+            # No handshake: publish each frame when it is due, stamped on the shared monotonic clock.
+            got = world.take_frame()
+            if got is not None:
+                frame, cap_ns = got
+                b.publish(frame, self.wall0_ns + cap_ns, self.wall0_ns + t * 1000)
+                self.ticks += 1
+            return 0
         if self._waiting:
             self._blocked = not self._tick_done(self._waiting)
             if not self._blocked:
@@ -531,11 +539,17 @@ def link_keys(link: str, port) -> dict:
 
 
 def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = None, seed: int = 1,
-            progress=None, workdir: Path | None = None, link: str = "uart") -> tuple[dict, object]:
-    """Drive the course with the real MCU host build in lockstep; `mode` = process | inproc."""
+            progress=None, workdir: Path | None = None, link: str = "uart",
+            clock: str = "lockstep") -> tuple[dict, object]:
+    """Drive the course with the real MCU host build; `mode` = process | inproc.
+
+    lockstep: the world owns time (above). realtime: the MCU runs its own 1 kHz clock, the vehicle
+    program its monotonic clock; the world steps 1 ms per millisecond of wall time (catching up when
+    a frame's rendering made it late), sends encoder counts and takes the MCU's newest outputs.
+    Not repeatable, by nature; the real-board and QEMU tiers run this way."""
     import tempfile
     from tests.hil_sim.direct import PROCESSING_US
-    from tests.hil_sim.mcu_runner import HostMcu, build
+    from tests.hil_sim.mcu_runner import HostMcu, PlantOut, build
     from tests.hil_sim.world import World
     try:
         build("host")
@@ -548,18 +562,26 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
         tmp = tempfile.TemporaryDirectory(prefix="ains-hil-")
         workdir = Path(tmp.name)
     world = World(course, cfg, faults, seed=seed, camera=controller != "ir")
-    mcu = HostMcu(workdir, clock="lockstep", drive=cfg.drive.type, can=link == "can")
+    realtime = clock == "realtime"
+    mcu = HostMcu(workdir, clock=clock, drive=cfg.drive.type, can=link == "can")
     proxy = computer = None
     try:
         mcu.start()
         proxy = LinkProxy(mcu.can_path if link == "can" else mcu.link_path, workdir, faults, seed,
-                          delay_us=PROCESSING_US if mode == "process" else 0)
+                          delay_us=PROCESSING_US if mode == "process" and not realtime else 0)
         if mode == "process":
-            computer = LoopProcess(cfg, controller, proxy.path, workdir, world, gcs, link=link)
+            computer = LoopProcess(cfg, controller, proxy.path, workdir, world, gcs, link=link,
+                                   realtime=realtime)
         else:
             computer = InprocComputer(cfg, controller, proxy.path, world, link=link)
         battery = world.vehicle.plant.battery_mv
-        out = mcu.step(0, 0, 0, battery, 0)
+        if realtime:
+            out = PlantOut(state=0, faults=0, out_a=0, out_b=0, time_us=0)
+            wall0 = time.monotonic_ns()
+            if mode == "process":
+                computer.wall0_ns = wall0
+        else:
+            out = mcu.step(0, 0, 0, battery, 0)
         state, faults_seen = out.state, out.faults
         stop_us = None                   # when the MCU first went STOPPING (its watchdog, or a DISARM)
         reason = None
@@ -570,7 +592,14 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
             blocked = mode == "process" and computer.blocked
             proxy.pump_to_mcu(t, tx)
             enc_a, enc_b = world.vehicle.encoders()
-            out = mcu.step(t, enc_a, enc_b, battery, 0 if blocked else proxy.to_mcu)
+            if realtime:
+                mcu.send_plant(enc_a, enc_b, battery)
+                out = mcu.latest() or out
+                ahead_ns = wall0 + t * 1000 - time.monotonic_ns()
+                if ahead_ns > 0:
+                    time.sleep(ahead_ns * 1e-9)
+            else:
+                out = mcu.step(t, enc_a, enc_b, battery, 0 if blocked else proxy.to_mcu)
             if out.state != state and out.state == MCU_STOPPING and stop_us is None:
                 stop_us = t
             state = out.state
@@ -583,7 +612,7 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
             reason = world.finished()
         world.recorder.end_reason = reason
         extra = {"mode": mode, "controller": controller, "speed_m_s": cfg.loop.speed_m_s,
-                 "mcu": "host-lockstep", "link": link, "mcu_faults": int(out.faults), "mcu_faults_seen": int(faults_seen),
+                 "mcu": "host-" + clock, "link": link, "mcu_faults": int(out.faults), "mcu_faults_seen": int(faults_seen),
                  "mcu_state": int(out.state), "link_bytes_to_mcu": proxy.to_mcu,
                  "mcu_stopping_after_fault_s": (round(stop_us * 1e-6 - world.first_fault_s, 4)
                                                 if stop_us is not None and world.first_fault_s is not None
