@@ -366,6 +366,30 @@ _PARAM_GET = struct.Struct("<B")
 _MAGIC = struct.Struct("<I")
 
 
+SETPOINT_LIMIT = 32767              # |speed_mm_s|, |curvature_per_km| on the wire (symmetric int16)
+
+
+def _wire_int(x: float, scale: float) -> int:
+    if x != x:                          # NaN: never on the wire
+        return 0
+    y = x * scale
+    if y >= SETPOINT_LIMIT:
+        return SETPOINT_LIMIT
+    if y <= -SETPOINT_LIMIT:
+        return -SETPOINT_LIMIT
+    return int(y + 0.5) if y >= 0.0 else -int(0.5 - y)     # nearest, halves away from zero
+
+
+def setpoint_units(speed_m_s: float, curvature_1pm: float) -> tuple[int, int]:
+    """SI speed (m/s) and curvature (1/m, > 0 = left) -> SETPOINT wire units (mm/s, 1/km).
+
+    Rounded to the nearest integer (halves away from zero), clamped to +-32767 (so reversing the
+    sign never overflows); NaN gives 0 (callers that count bad commands test `x != x` first).
+    The one conversion the loop, the simulator and tools share.
+    """
+    return _wire_int(speed_m_s, 1000.0), _wire_int(curvature_1pm, 1000.0)
+
+
 def setpoint_payload(speed_mm_s: int, curvature_per_km: int) -> bytes:
     return _SETPOINT.pack(speed_mm_s, curvature_per_km)
 

@@ -247,3 +247,21 @@ def test_param_table_matches_spec_names():
     assert P.check_param(1, 10) == P.ACK_OUT_OF_RANGE
     assert P.check_param(99, 1) == P.ACK_UNKNOWN_ID
     assert P.check_param(2, float("nan")) == P.ACK_BAD_VALUE
+
+
+def test_setpoint_units_rounds_clamps_and_drops_nan():
+    u = P.setpoint_units
+    assert u(0.5, 0.0) == (500, 0)
+    assert u(1.2345, -2.0) == (1235, -2000)           # nearest
+    assert u(0.0005, -0.0005) == (1, -1)                # halves away from zero, symmetric
+    assert u(-0.0004, 0.0004) == (0, 0)
+    assert u(0.1, 0.29) == (100, 290)                   # no binary noise (0.29 * 1000 = 289.99...)
+    assert u(40.0, 1e9) == (32767, 32767)               # clamped
+    assert u(-40.0, -1e9) == (-32767, -32767)           # symmetric: -32768 never sent
+    assert u(math.inf, -math.inf) == (32767, -32767)
+    assert u(math.nan, 1.0) == (0, 1000)
+    assert u(1.0, math.nan) == (1000, 0)
+    for speed, kappa in ((0.3, 1.5), (-2.5, -0.25), (math.nan, math.nan), (1e6, -1e6)):
+        mm, km = u(speed, kappa)
+        assert isinstance(mm, int) and isinstance(km, int)
+        assert P.setpoint_payload(mm, km)                # always packs as int16
