@@ -438,6 +438,8 @@ class LoopProcess:
         self._blocked = False
         self.realtime = realtime
         self.wall0_ns = 0             # realtime: monotonic time of virtual time 0
+        self._state = -1
+        self.lost_events = 0
 
     def log_tail(self, n: int = 1200) -> str:
         try:
@@ -485,11 +487,13 @@ class LoopProcess:
                 frame, cap_ns = got
                 b.publish(frame, self.wall0_ns + cap_ns, self.wall0_ns + t * 1000)
                 self.ticks += 1
+            self._watch_state()
             return 0
         if self._waiting:
             self._blocked = not self._tick_done(self._waiting)
             if not self._blocked:
                 self._waiting = 0
+                self._watch_state()
             return b.tx_bytes_total
         if b.loop_blocked:
             self._blocked = True
@@ -509,10 +513,24 @@ class LoopProcess:
         self._blocked = not self._tick_done(seq)
         if not self._blocked:
             self._waiting = 0
+            self._watch_state()
         return b.tx_bytes_total
 
+    def _watch_state(self) -> None:
+        """Count the vehicle program's own line-lost episodes (its state machine, via the bridge)."""
+        from firmware import vehicle_state as VS
+        s = self.bridge.loop_state
+        if s != self._state:
+            if s == VS.LINE_LOST:
+                self.lost_events += 1
+            self._state = s
+
     def stats(self) -> dict:
-        return {"loop_ticks": self.ticks, "loop_state": self.bridge.loop_state}
+        from firmware import vehicle_state as VS
+        s = self.bridge.loop_state
+        return {"loop_ticks": self.ticks, "loop_state": s,
+                "loop_state_name": VS.STATE_NAMES[s] if 0 <= s < len(VS.STATE_NAMES) else str(s),
+                "detector_lost_events": self.lost_events}
 
     def close(self) -> None:
         import subprocess
