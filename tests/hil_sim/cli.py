@@ -182,8 +182,8 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
 # ---- the HIL run: real MCU host build in lockstep, vehicle computer in process or in the loop program --
 
 PROXY_WAIT_S = 3.0              # how long the proxy waits for bytes the computer said it wrote
-LOOP_ATTACH_S = 60.0
-LOOP_TICK_S = 20.0              # one tick of the vehicle program may take this long (wall) before we give up            # the vehicle program's start-up (imports OpenCV, numpy) on a busy machine
+LOOP_ATTACH_S = 60.0            # the vehicle program's start-up (imports OpenCV, numpy) on a busy machine
+LOOP_TICK_S = 20.0              # one tick of the vehicle program may take this long (wall) before we give up
 MCU_ARMED = 1
 MCU_STOPPING = 2
 
