@@ -175,6 +175,23 @@ def test_loop_url_counts_every_byte_written():
         assert link.counters.rx_errors == 0
 
 
+def test_setpoint_encoded_once(peer, monkeypatch):
+    """The payload Link packs is framed as it is: not unpacked and packed again by the backend."""
+    link = open_link(serial_cfg(peer.path))
+    try:
+        peer.read_frames(want=1)                             # the HELLO_REQUEST at open
+
+        def no(*a, **k):
+            raise AssertionError("setpoint re-encoded")
+        monkeypatch.setattr(P, "encode_setpoint", no)
+        seq = link.send_setpoint(-300, 1500)
+        got = peer.read_frames(want=1)
+        assert got == [(P.SETPOINT, seq, P.setpoint_payload(-300, 1500))]
+        assert link.counters.tx_bytes == 1 + 8 + P.SETPOINT_WIRE_SIZE
+    finally:
+        link.close()
+
+
 def test_seq_wraps():
     with open_link(serial_cfg("loop://")) as link:
         link._seq = 65534

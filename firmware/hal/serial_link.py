@@ -118,10 +118,8 @@ class SerialLink(Link):
                 pass
 
     def _send(self, msg_type: int, seq: int, payload) -> int:
-        if msg_type == P.SETPOINT:
-            n = P.encode_setpoint(self._txbuf, seq, *P._SETPOINT.unpack_from(payload))
-        else:
-            n = P.encode_frame(self._txbuf, msg_type, seq, payload)
+        # one encoding for every type: the payload arrives packed (SETPOINT included)
+        n = P.encode_frame(self._txbuf, msg_type, seq, payload)
         self._write(n)
         return n
 
