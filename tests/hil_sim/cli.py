@@ -171,8 +171,8 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
                                   workdir=workdir, link=link)
     else:
         if mcu != "host":
-            raise UsageError(f"--mcu {mcu}: only the host build is wired into the simulator so far "
-                             "(QEMU and real boards are later issues)")
+            raise UsageError(f"--mcu {mcu}: a real board on a serial port is not wired into the "
+                             "simulator yet (have host, qemu)")
         rep, world = run_hil(course, cfg, controller, faults, mode=mode, gcs=gcs, seed=seed,
                              progress=progress, workdir=workdir, link=link, clock=clock)
     rep["wall_s"] = round(time.monotonic() - t0, 3)
