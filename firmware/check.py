@@ -51,10 +51,10 @@ def _wiring_hint(cfg: Config) -> str:
 
 def _sniff_versions(port: str, baud: int, seconds: float) -> set[int]:
     """Protocol versions in CRC-valid frames on a serial port (the decoder drops foreign versions)."""
-    import serial
+    from firmware.hal.serial_link import open_serial   # the link's DTR/RTS levels: no MCU reset
     seen: set[int] = set()
     try:
-        with serial.serial_for_url(port, baudrate=baud, timeout=0.05) as ser:
+        with open_serial(port, baud, timeout=0.05) as ser:
             deadline = time.monotonic() + seconds
             buf = b""
             while time.monotonic() < deadline:

@@ -192,6 +192,30 @@ def test_setpoint_encoded_once(peer, monkeypatch):
         link.close()
 
 
+def test_modem_lines_keep_a_shared_flashing_adapter_running(peer, monkeypatch):
+    """RTS -> BOOT0, DTR -> NRST (docs/flash.md, pins active-low): the link and `firmware check`
+    open with DTR released (NRST high) and RTS asserted (BOOT0 low). A pty has no modem lines, so
+    the levels are read off the Serial object as it opens."""
+    import serial
+
+    from firmware import check
+    from firmware.hal.serial_link import serial_port
+
+    ser = serial_port(peer.path, 115200)
+    assert not ser.is_open and (ser.dtr, ser.rts) == (False, True)
+    seen = []
+    real_open = serial.Serial.open
+
+    def spy_open(self):
+        seen.append((self.dtr, self.rts))
+        real_open(self)
+    monkeypatch.setattr(serial.Serial, "open", spy_open)
+    with open_link(serial_cfg(peer.path)) as link:
+        assert link.connected
+    check._sniff_versions(peer.path, 115200, 0.01)
+    assert seen == [(False, True), (False, True)]
+
+
 def test_seq_wraps():
     with open_link(serial_cfg("loop://")) as link:
         link._seq = 65534

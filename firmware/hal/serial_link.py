@@ -38,6 +38,29 @@ _REASONS = {
 }
 
 
+# Modem lines while the port is the link. The flashing adapter of docs/flash.md drives RTS -> BOOT0
+# and DTR -> NRST, its pins active-low (asserted = low). pyserial asserts both by default, which
+# holds such an MCU in reset; the link keeps DTR released (NRST high: running) and RTS asserted
+# (BOOT0 low: the application boots on the next reset), as tools/stm32boot does when it finishes.
+LINK_DTR = False
+LINK_RTS = True
+
+
+def serial_port(url: str, baud: int, **kwargs) -> serial.SerialBase:
+    """An unopened pyserial port (device or URL) with the link's DTR/RTS levels, applied by open()."""
+    ser = serial.serial_for_url(url, baudrate=baud, do_not_open=True, **kwargs)
+    ser.dtr = LINK_DTR
+    ser.rts = LINK_RTS
+    return ser
+
+
+def open_serial(url: str, baud: int, **kwargs) -> serial.SerialBase:
+    """serial_port(), opened: the lines take their levels as the port opens (no reset pulse)."""
+    ser = serial_port(url, baud, **kwargs)
+    ser.open()
+    return ser
+
+
 def _errno_of(exc: BaseException | None) -> int | None:
     """The errno behind an exception, looking through pyserial's wrapping (termios.error too)."""
     seen = 0
@@ -90,8 +113,8 @@ class SerialLink(Link):
 
     def _open(self) -> None:
         try:
-            ser = serial.serial_for_url(self.port, baudrate=self.baud, timeout=0,
-                                        write_timeout=WRITE_TIMEOUT_S, exclusive=True)
+            ser = open_serial(self.port, self.baud, timeout=0, write_timeout=WRITE_TIMEOUT_S,
+                              exclusive=True)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise LinkError("%s: %s" % (self.port, _reason(exc))) from exc
         self._ser = ser
