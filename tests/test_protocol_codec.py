@@ -265,3 +265,19 @@ def test_setpoint_units_rounds_clamps_and_drops_nan():
         mm, km = u(speed, kappa)
         assert isinstance(mm, int) and isinstance(km, int)
         assert P.setpoint_payload(mm, km)                # always packs as int16
+
+
+def test_protocol_doc_names_only_counters_that_exist():
+    # every counter docs/protocol.md names in backticks is a TELEMETRY field or a link counter
+    import re
+    from pathlib import Path
+
+    from firmware.hal.link import LinkCounters
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    named = set(re.findall(r"`([a-z_]+_(?:errors|types|seq|trips|version|dropped))`", doc))
+    named |= set(re.findall(r"`(bad_[a-z_]+)`", doc))
+    known = set(P.Telemetry.FIELDS) | set(LinkCounters.__slots__) | {"protocol_version"}
+    assert named and named <= known, sorted(named - known)
+    # STOPPING ramps at failsafe_decel after a fault, at decel after DISARM (mcu/motor_ctrl.c)
+    row = next(line for line in doc.splitlines() if line.startswith("| 2 | STOPPING"))
+    assert "`failsafe_decel`" in row and "`decel`" in row
