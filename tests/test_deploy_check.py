@@ -46,10 +46,7 @@ def replay(frames: Path) -> str:
 @pytest.fixture
 def host_mcu(tmp_path: Path):
     from tests.hil_sim.mcu_runner import HostMcu, build, build_id
-    try:
-        build("host")
-    except RuntimeError as exc:
-        pytest.skip(f"host MCU build failed: {exc}")
+    build("host")            # a broken C build fails the test (RuntimeError), never a skip
     with HostMcu(tmp_path / "mcu", clock="realtime", plant=False) as mcu:
         mcu.build_id = build_id("host")
         yield mcu
@@ -173,3 +170,12 @@ def test_bad_config_is_one_line(tmp_path: Path) -> None:
     proc = run_check(bad)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "baud" in proc.stderr and str(bad) in proc.stderr
+
+
+def test_no_fixture_turns_a_broken_build_into_a_skip():
+    # a C build error must show as a failure: a skip would hide it in the summary
+    here = Path(__file__).resolve().parent
+    bad = [f.name for f in sorted(here.glob("test_*.py"))
+           if re.search(r"skip\([^)]*build failed", f.read_text())]
+    assert bad == []
+

@@ -109,10 +109,7 @@ class Relay:
 @pytest.fixture
 def rig(tmp_path: Path):
     from tests.hil_sim.mcu_runner import HostMcu, build
-    try:
-        build("host")
-    except RuntimeError as exc:
-        pytest.skip(f"host MCU build failed: {exc}")
+    build("host")            # a broken C build fails the test (RuntimeError), never a skip
     frames = tmp_path / "frames"
     frames.mkdir()
     for i in range(4):
