@@ -549,6 +549,30 @@ def test_ackermann_through_the_core(core):
     assert core.outputs() == (0, 0)
 
 
+def test_encoder_counts_wrapping_past_int32_read_the_right_speed(core):
+    # left counts up through INT32_MAX -> INT32_MIN, right counts down through INT32_MIN -> INT32_MAX,
+    # both at 4 ticks per ms = 1000 mm/s at 4000 ticks/m; the wrap lies inside the 20 ms window
+    def wrap(x: int) -> int:
+        return (x + 2**31) % 2**32 - 2**31
+
+    a0, b0 = 2**31 - 1 - 4 * 50, -2**31 + 4 * 50
+    core.lib.tb_set_encoders(a0, b0)
+    core.boot()
+    core.lib.tb_set_encoders(a0, b0)
+    core.run(25)                                   # standing: speed window full of a0/b0
+    core.frames()
+    speeds = []
+    for k in range(1, 101):
+        core.lib.tb_set_encoders(wrap(a0 + 4 * k), wrap(b0 - 4 * k))
+        core.run(1)
+        speeds += [(k, P.Telemetry().decode(f[2])) for f in core.frames() if f[0] == P.TELEMETRY]
+    crossed = [(k, t) for k, t in speeds if 50 < k <= 70]       # windows that span the wrap
+    assert crossed
+    for k, t in speeds:
+        if k >= 20:                                # the window holds moving samples only
+            assert (t.wheel_left_mm_s, t.wheel_right_mm_s) == (1000, -1000), (k, t)
+
+
 # ---- wheel-speed PI, dead-band ---------------------------------------------------------------
 
 class Wheel:
