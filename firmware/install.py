@@ -239,6 +239,24 @@ def _unlink(path: Path) -> None:
         raise InstallError(f"{path}: cannot remove: {exc.strerror}") from None
 
 
+def _rmdir(path: Path) -> None:
+    try:
+        path.rmdir()
+    except FileNotFoundError:
+        pass
+    except OSError as exc:
+        raise InstallError(f"{path}: cannot remove directory: {exc.strerror}") from None
+
+
+def _rmtree(path: Path) -> None:
+    try:
+        shutil.rmtree(path)
+    except FileNotFoundError:
+        pass
+    except OSError as exc:
+        raise InstallError(f"{exc.filename or path}: cannot remove: {exc.strerror}") from None
+
+
 # ---- planning ------------------------------------------------------------------------------------
 
 def plan_user(t: Target) -> list[Step]:
@@ -364,10 +382,10 @@ def plan_uninstall(t: Target, purge: bool) -> list[Step]:
         if others:
             steps.append(Step(f"{cfg_dir}: left (holds {', '.join(sorted(others))})"))
         else:
-            steps.append(Step(f"{cfg_dir}: remove directory", lambda: cfg_dir.rmdir(), t.live))
+            steps.append(Step(f"{cfg_dir}: remove directory", lambda: _rmdir(cfg_dir), t.live))
     if state.is_dir():
         steps.append(Step(f"{state}: remove (the service's state directory)",
-                          lambda: shutil.rmtree(state), t.live))
+                          lambda: _rmtree(state), t.live))
     return steps
 
 

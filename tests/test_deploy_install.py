@@ -179,3 +179,26 @@ def test_unwritable_root_names_the_file(tmp_path: Path) -> None:
     proc = run("install", "--root", str(root))
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "etc/systemd/system/ains.service: cannot write" in proc.stderr
+
+
+def _purge_steps(root: Path) -> dict[str, install.Step]:
+    t = install.Target(root=root, user="ains", config_dir=install.PurePosixPath("/etc/ains"))
+    return {s.what.split(":")[0]: s for s in install.plan_uninstall(t, purge=True) if s.run}
+
+
+def test_purge_errors_are_one_line_install_errors(tmp_path: Path, monkeypatch) -> None:
+    # main() prints an InstallError as one line (exit 1); a bare OSError was a traceback
+    root = tmp_path / "root"
+    cfg_dir, state = root / "etc/ains", root / "var/lib/ains"
+    cfg_dir.mkdir(parents=True)
+    (state / "log").mkdir(parents=True)
+    steps = _purge_steps(root)
+    (cfg_dir / "notes.txt").write_text("appeared after planning")     # the directory is not empty
+    with pytest.raises(install.InstallError, match=r"etc/ains: cannot remove directory: "):
+        steps[str(cfg_dir)].run()
+
+    def busy(path, *a, **k):
+        raise OSError(16, "Device or resource busy", str(path))        # e.g. a mount point
+    monkeypatch.setattr(install.shutil, "rmtree", busy)
+    with pytest.raises(install.InstallError, match=r"var/lib/ains: cannot remove: Device or resource busy"):
+        steps[str(state)].run()
