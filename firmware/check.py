@@ -103,7 +103,7 @@ def _open_camera(cfg: Config, rep: Report):
 
 
 def _open_link(cfg: Config, rep: Report, hello_timeout_s: float):
-    from firmware.hal.link import LinkError, LinkTimeout, open_link
+    from firmware.hal.link import LinkClosed, LinkError, LinkTimeout, open_link
     where = cfg.link.port if cfg.link.kind == "serial" else f"{cfg.link.interface} {cfg.link.channel}"
     try:
         link = open_link(cfg.link)
@@ -130,6 +130,11 @@ def _open_link(cfg: Config, rep: Report, hello_timeout_s: float):
             seen = f" ({rx_bad} garbled frames received: wrong baud rate?)" if rx_bad else " (nothing received)"
             rep.fail("mcu", f"{where}: no HELLO from the MCU within {hello_timeout_s:g} s{seen}: "
                             + _wiring_hint(cfg))
+        link.close()
+        return None
+    except LinkClosed as exc:  # the port went away while waiting (unplugged, hung up)
+        rep.fail("mcu", f"{exc}: the port closed while waiting for HELLO (adapter unplugged, or "
+                        "another program took it?)")
         link.close()
         return None
     except LinkError as exc:   # a HELLO of another protocol version: the link names both
@@ -177,9 +182,8 @@ def _watch(cam, link, cfg: Config, seconds: float, rep: Report) -> None:
         if n == 0:
             rep.fail("telemetry", f"no TELEMETRY from the MCU in {elapsed:.1f} s after its HELLO")
         else:
-            faults = [name for bit, name in P.FAULT_NAMES.items() if t.faults & bit] or ["none"]
             rep.ok("telemetry", f"{n / elapsed:.1f} Hz, state {P.STATE_NAMES.get(t.state, t.state)}, "
-                                f"faults {'+'.join(faults)}, battery {t.battery_mv / 1000:.2f} V, "
+                                f"faults {P.fault_names(t.faults) if t.faults else 'none'}, battery {t.battery_mv / 1000:.2f} V, "
                                 f"uptime {t.uptime_ms / 1000:.1f} s")
         c = link.counters
         rep.info("counters", "computer: " + ", ".join(f"{k} {v}" for k, v in c.as_dict().items()))

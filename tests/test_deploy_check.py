@@ -172,6 +172,53 @@ def test_bad_config_is_one_line(tmp_path: Path) -> None:
     assert proc.stderr.strip().count("\n") == 0 and "baud" in proc.stderr and str(bad) in proc.stderr
 
 
+class _FakeLink:
+    """Just enough of a Link for check's own code paths."""
+
+    def __init__(self, faults: int = 0, hello_error: Exception | None = None) -> None:
+        from firmware.hal.link import LinkCounters
+        self.telemetry = P.Telemetry()
+        self.telemetry.faults = faults
+        self.telemetry_count = 0
+        self.counters = LinkCounters()
+        self.hello_error = hello_error
+
+    def poll(self) -> int:
+        self.telemetry_count += 1
+        return 1
+
+    def wait_hello(self, timeout_s: float):
+        raise self.hello_error
+
+    def close(self) -> None:
+        pass
+
+
+def test_telemetry_faults_named_by_the_protocol_module(capsys):
+    from firmware import check
+    from firmware.config import load_config
+    rep = check.Report()
+    check._watch(None, _FakeLink(faults=P.FAULT_COMMAND_TIMEOUT | 0x0100), load_config(), 0.01, rep)
+    out = capsys.readouterr().out
+    assert "faults " + P.fault_names(P.FAULT_COMMAND_TIMEOUT | 0x0100) + "," in out   # unknown bit kept
+    check._watch(None, _FakeLink(), load_config(), 0.01, rep)
+    assert "faults none," in capsys.readouterr().out
+
+
+def test_link_closed_during_hello_is_one_line_without_the_flash_hint(capsys, monkeypatch):
+    from firmware import check
+    from firmware.config import load_config
+    from firmware.hal import link as link_mod
+    err = link_mod.LinkClosed("/dev/ttyUSB0: HELLO: not connected (port closed by the other end)")
+    monkeypatch.setattr(link_mod, "open_link", lambda cfg: _FakeLink(hello_error=err))
+    rep = check.Report()
+    assert check._open_link(load_config(), rep, 0.1) is None
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if " mcu " in ln]
+    assert len(lines) == 1 and "FAIL" in lines[0] and "port closed" in lines[0]
+    assert "flash" not in lines[0]
+    assert rep.failed == ["mcu"]
+
+
 def test_no_fixture_turns_a_broken_build_into_a_skip():
     # a C build error must show as a failure: a skip would hide it in the summary
     here = Path(__file__).resolve().parent

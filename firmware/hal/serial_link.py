@@ -25,6 +25,8 @@ READ_CHUNK = 4096
 MAX_READS_PER_POLL = 8
 _HANGUP = select.POLLHUP | select.POLLERR | select.POLLNVAL
 
+# Why a port would not open, by errno. tools/stm32boot/port.py words its own open errors (its tests
+# and its busy-retry match them, and tools/ may import only firmware.protocol), so it keeps them.
 _REASONS = {
     errno.ENOENT: "no such port (device not present or unplugged)",
     errno.ENODEV: "no such device",
