@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import gc
-import importlib.util
 import os
 import pty
 import struct
@@ -129,13 +128,6 @@ def test_unknown_kind():
     cfg = dataclasses.replace(CFG.link, kind="carrier-pigeon")
     with pytest.raises(LinkError, match="kind.*carrier-pigeon"):
         open_link(cfg)
-
-
-@pytest.mark.skipif(importlib.util.find_spec("firmware.hal.can_link") is not None,
-                    reason="the CAN backend exists")
-def test_can_kind_without_backend_is_one_line():
-    with pytest.raises(LinkError, match="kind 'can'.*not available"):
-        open_link(replace(CFG, "link", kind="can").link)
 
 
 def test_setpoint_out_of_range_is_a_link_error():

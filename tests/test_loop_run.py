@@ -449,7 +449,10 @@ def test_arm_button_that_cannot_be_used_is_named(tmp_path, mcu):
 def test_camera_reopen_backs_off_while_the_camera_is_missing(tmp_path, mcu):
     # 2 s of frames per (re)open: enough for the auto-arm retry (1 s) after the fault clears
     frames = make_frames(tmp_path / "f", "L" * 60)
-    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path, camera={"replay_loop": False})
+    # frame_timeout_ms 300: a reopened replay's first frames come late on a loaded machine, and
+    # this test is about the reopen backoff, not the 100 ms detection (tested elsewhere)
+    cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path,
+                       camera={"replay_loop": False, "frame_timeout_ms": 300})
     lp = LoopProc(cfg, "--max-ticks", "3000")
     hidden = tmp_path / "hidden"
     try:
