@@ -21,9 +21,10 @@ from tests.test_link_contract import CFG, link_config
 
 pytestmark = pytest.mark.timeout(120)
 SPEED_MM_S = 600
-# Half the default wheel PI gains: the plant port under QEMU adds ~5-10 ms of I/O delay to the wheel
-# loop (records delivered at ~15 kB/s, the simulator's own realtime period), where the defaults
-# (tuned on the 1 ms lockstep tier) are close to their stability margin and can limit-cycle.
+# Half the default wheel PI gains: this rig runs free in realtime (no hold, docs/qemu.md), and its
+# Python plant loop (4 ms period) plus QEMU's byte-per-turn plant port add ~5-10 ms of delay to the
+# wheel loop, where the defaults (tuned for 1 ms plant I/O) can limit-cycle. (The paced HIL run,
+# tests/test_qemu_course.py, uses the defaults.)
 DRIVE = replace(CFG, "drive", wheel_kp=CFG.drive.wheel_kp / 2, wheel_ki=CFG.drive.wheel_ki / 2).drive
 
 
@@ -41,6 +42,7 @@ class Rig:
         link.observer = lambda t, s, p: self.tel.append(P.Telemetry().decode(p)) if t == P.TELEMETRY else None
         self._t = time.monotonic()
         self._next_sp = 0.0
+        self.max_gap = 0.0                   # longest wall-clock gap between two plant steps
         mcu.send_plant(0, 0)
 
     def run(self, seconds: float, until=None) -> bool:
@@ -52,6 +54,7 @@ class Rig:
                 self.out = out
                 self.outs.append(out)
             a, b = (self.out.out_a, self.out.out_b) if self.out else (0, 0)
+            self.max_gap = max(self.max_gap, now - self._t)
             self.vehicle.step(a, b, min(now - self._t, 0.05))
             self._t = now
             if self.plant_on:
@@ -87,8 +90,15 @@ def test_pi_loop_reaches_the_commanded_wheel_speed(rig):
     assert rig.vehicle.path_m == 0.0                     # disarmed: nothing moves
     arm_and_drive(rig)
     rig.run(2.0)                                          # 0.6 m/s at 3 m/s^2: settled well before
-    n0, path0, t0 = len(rig.tel), rig.vehicle.path_m, time.monotonic()
-    rig.run(2.0)
+    for _ in range(3):                  # a window in which this (free-running) plant kept pace
+        n0, path0, t0 = len(rig.tel), rig.vehicle.path_m, time.monotonic()
+        rig.max_gap = 0.0
+        rig.run(2.0)
+        if rig.max_gap < 0.05:
+            break
+        print("plant loop starved for %.0f ms (busy host): measuring again" % (rig.max_gap * 1000))
+    else:
+        pytest.fail("the host never gave this realtime plant loop 2 s without a 50 ms gap")
     late = rig.tel[n0:]
     model_speed = (rig.vehicle.path_m - path0) / (time.monotonic() - t0)
     assert len(late) > 20, "no telemetry while driving"

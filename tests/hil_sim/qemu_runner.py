@@ -67,6 +67,9 @@ BOARD = "netduinoplus2"
 UNIX_PATH_MAX = 100
 _PTY_LINE = re.compile(rb"char device redirected to (\S+) \(label serial0\)")
 _CRC = struct.Struct("<H")
+# PLANT_IN with the QEMU board's use of the last reserved word: hold_ms (offset 28, 0 = run free)
+PLANT_IN_QEMU = struct.Struct("<B3xiiH2xQII")
+assert PLANT_IN_QEMU.size == PLANT_IN.size
 
 
 def missing_tools() -> str | None:
@@ -253,6 +256,11 @@ class QemuMcu:
         self._qmp("cont")
         self.paused = False
 
+    def last_tick_us(self) -> int | None:
+        """The MCU clock of the newest PLANT_OUT (its last control tick), or None before the first."""
+        with self._lock:
+            return None if self._latest is None else self._latest.time_us
+
     def clock_us(self) -> int | None:
         """The MCU's clock now, estimated from the newest PLANT_OUT (its tick time) plus the wall time
         since it arrived (frozen while paused); None before the first PLANT_OUT."""
@@ -349,16 +357,18 @@ class QemuMcu:
              link_rx_total: int = 0) -> PlantOut:
         raise McuError("QEMU runs in realtime only: use send_plant()/latest(), not step()")
 
-    def send_plant(self, enc_a: int, enc_b: int, battery_mv: int = 12000, time_us: int | None = None) -> None:
+    def send_plant(self, enc_a: int, enc_b: int, battery_mv: int = 12000, time_us: int | None = None,
+                   hold_ms: int = 0) -> None:
         """Update the encoder counts and battery voltage the MCU reads (repeated as a keepalive).
 
         `time_us` is when the counts were true, on any clock that runs at the MCU's rate (the firmware
         estimates the offset): the simulator's time in the MCU's clock, or by default the wall clock
-        (right for a plant integrated in wall time)."""
+        (right for a plant integrated in wall time). `hold_ms` != 0 lets the MCU's clock run up to
+        that millisecond and stop there until a later record moves it on (docs/qemu.md)."""
         if self._sock is None:
             raise McuError("QEMU MCU not started")
         t_us = time.monotonic_ns() // 1000 if time_us is None else time_us
-        frame = plant_frame(PLANT_IN.pack(PLANT_STEP, enc_a, enc_b, battery_mv, t_us, 0))
+        frame = plant_frame(PLANT_IN_QEMU.pack(PLANT_STEP, enc_a, enc_b, battery_mv, t_us, 0, hold_ms))
         with self._send_lock:
             self._last_in = frame
             if self._pending_in is not None:

@@ -3,16 +3,17 @@
 Same world (course, vehicle dynamics, camera renderer), vehicle computer (InprocComputer: detector,
 controller and the loop's rules talking through firmware.hal.link) and link proxy (link faults) as
 the lockstep run in cli.py, with the STM32F405 image in qemu-system-arm (QemuMcu) instead of the
-host build. QEMU cannot be stepped tick by tick, so the two take turns in slices: QEMU paused over
-QMP (its virtual clock, and with it the MCU's uptime, SysTick and TIM2, stops with the guest), the
-world runs its 1 ms steps up to the MCU's clock (QemuMcu.clock_us(): the newest PLANT_OUT's tick
-time plus the wall time since), the encoder counts go over the plant port stamped with the world's
-time in the MCU's clock, QEMU resumes and the firmware runs in realtime for SLICE_US (by its clock),
-then QEMU pauses and the world applies the newest PLANT_OUT. A simulator slower than realtime (camera
-rendering on a busy host) therefore never makes the MCU see its wheels stand still or its setpoints
-stop: the run is paced, slower than wall-clock time, but consistent. Within a slice the firmware
-runs on its own realtime clock (nothing is stepped), so timing still varies run to run. The report
-adds `rt_lag_ms_p50/p99/max` (world behind the MCU at each catch-up), `rt_pauses`, `rt_paused_s`.
+host build. QEMU cannot be stepped tick by tick, so the two take turns in slices paced by the
+firmware's hold (docs/qemu.md): the world runs its 1 ms steps up to the MCU's last control tick (the
+newest PLANT_OUT), sends the encoder counts stamped with the world's time in the MCU's clock and a
+grant `hold_ms` SLICE_US further on; the firmware runs in realtime up to the grant and holds its
+clock there (control ticks, command watchdog and plant-loss timer stand still) until the next
+PLANT_IN; the world applies the newest PLANT_OUT. A simulator slower than realtime (camera
+rendering, a busy host, a starved Python thread) therefore never reaches the MCU as lost time: the
+run is paced, slower than wall-clock time, but consistent; within a slice the firmware runs on its
+own realtime clock, so timing still varies run to run. The report adds `rt_lag_ms_p50/p99/max`
+(world behind the MCU at each catch-up), `rt_grants`, `rt_mcu_run_s` (wall time spent waiting for
+the MCU to reach its grants).
 
 The vehicle program as a process (`--vehicle process`) runs on the simulator's virtual clock
 (lockstep ticks over the sim bridge) and is not wired to the realtime tier: `--mcu qemu` uses the
@@ -54,8 +55,8 @@ def run_hil_qemu(course, cfg, controller: str, faults, seed: int = 1, progress=N
     mcu = QemuMcu(workdir, drive=cfg.drive.type, image=image)
     proxy = computer = None
     lags: list[float] = []
-    pauses = 0
-    paused_s = 0.0
+    grants = 0
+    waited_s = 0.0
     try:
         mcu.start()
         proxy = LinkProxy(mcu.link_path, workdir, faults, seed)
@@ -67,19 +68,17 @@ def run_hil_qemu(course, cfg, controller: str, faults, seed: int = 1, progress=N
         stop_us = None
         reason = None
         deadline = time.monotonic() + 10.0
-        while mcu.clock_us() is None:
+        while mcu.last_tick_us() is None:
             if time.monotonic() > deadline:
                 raise RuntimeError("no PLANT_OUT from QEMU within 10 s; stderr: " + mcu.stderr_text())
             time.sleep(0.001)
-        mcu.pause()
-        pauses += 1
-        mcu0 = mcu.clock_us()
+        mcu0 = mcu.last_tick_us()
         t = 0
         while reason is None:
-            # QEMU paused: the world catches up with the MCU's clock (frozen meanwhile)
-            pause_t = time.monotonic()
-            lags.append((mcu.clock_us() - mcu0 - world.t_us) / 1000.0)
-            while world.t_us < mcu.clock_us() - mcu0 and reason is None:
+            # the world catches up with the MCU's last tick (the MCU holds at its grant meanwhile)
+            behind = mcu.last_tick_us() - mcu0 - world.t_us
+            lags.append(behind / 1000.0)
+            while world.t_us < mcu.last_tick_us() - mcu0 and reason is None:
                 world.step(out_a, out_b)
                 t = world.t_us
                 computer.step(world, state)
@@ -87,20 +86,19 @@ def run_hil_qemu(course, cfg, controller: str, faults, seed: int = 1, progress=N
                     progress(world)
                 reason = world.finished()
             proxy.pump_to_mcu(t, 0)
-            mcu.send_plant(*world.vehicle.encoders(), battery, time_us=mcu0 + t)   # sampled at world time
-            mcu.resume()
-            paused_s += time.monotonic() - pause_t
-            # the MCU runs one slice in realtime
-            target = mcu0 + t + SLICE_US
-            limit = time.monotonic() + 5.0
-            while (mcu.clock_us() or 0) < target:
+            hold_ms = (mcu0 + t + SLICE_US) // 1000
+            mcu.send_plant(*world.vehicle.encoders(), battery, time_us=mcu0 + t, hold_ms=hold_ms)
+            grants += 1
+            # the MCU runs in realtime up to the grant and holds there
+            t_wait = time.monotonic()
+            limit = t_wait + 10.0
+            while mcu.last_tick_us() < hold_ms * 1000:
                 proxy.pump_from_mcu(t)
                 if time.monotonic() > limit or not mcu.running():
-                    raise RuntimeError("QEMU stopped running; stderr: " + mcu.stderr_text())
+                    raise RuntimeError("the MCU did not reach its grant (%d ms) within 10 s; stderr: %s"
+                                       % (hold_ms, mcu.stderr_text()))
                 time.sleep(0.0002)
-            mcu.pause()
-            pauses += 1
-            time.sleep(0.0005)                       # the last PLANT_OUT before the stop
+            waited_s += time.monotonic() - t_wait
             out = mcu.latest()
             if out is not None:
                 out_a, out_b = out.out_a, out.out_b
@@ -122,7 +120,7 @@ def run_hil_qemu(course, cfg, controller: str, faults, seed: int = 1, progress=N
                  "rt_lag_ms_p50": round(statistics.median(lags), 2) if lags else None,
                  "rt_lag_ms_p99": round(lags[int(0.99 * (len(lags) - 1))], 2) if lags else None,
                  "rt_lag_ms_max": round(lags[-1], 2) if lags else None,
-                 "rt_pauses": pauses, "rt_paused_s": round(paused_s, 3),
+                 "rt_grants": grants, "rt_mcu_run_s": round(waited_s, 3),
                  "plant_out_records": mcu.plant_out_count, "plant_in_records": mcu.plant_in_sent,
                  **computer.stats()}
         return world.report(extra), world
