@@ -171,6 +171,7 @@ class GcsConfig:
 class ControlConfig:
     lookahead_m: float = rng(0.05, 5.0)
     lookahead_per_m_s: float = rng(0.0, 2.0)
+    lookahead_per_m2_s2: float = rng(0.0, 2.0)
     lat_acc_m_s2: float = rng(0.1, 20.0)
     latency_s: float = rng(0.0, 1.0)
     speed_rise_m_s2: float = rng(0.01, 50.0)

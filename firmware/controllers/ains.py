@@ -28,7 +28,7 @@ FIT_RANGE_M = 0.40              # line points this near are used to extrapolate 
 
 
 class AinsController(Controller):
-    __slots__ = ("model", "_pts", "_cruise", "_l0", "_lv", "_lat", "_lat_s", "_rise", "_vcap", "_t_last",
+    __slots__ = ("model", "_pts", "_cruise", "_l0", "_lv", "_lq", "_lat", "_lat_s", "_rise", "_vcap", "_t_last",
                  "goal_x", "goal_y", "path_curvature")
     name = "ains"
 
@@ -38,7 +38,7 @@ class AinsController(Controller):
         self.model = CameraModel(cfg.camera)
         self._pts = np.full((cfg.vision.bands, 2), np.nan)
         self._cruise = cfg.loop.speed_m_s
-        self._l0, self._lv = c.lookahead_m, c.lookahead_per_m_s
+        self._l0, self._lv, self._lq = c.lookahead_m, c.lookahead_per_m_s, c.lookahead_per_m2_s2
         self._lat, self._lat_s, self._rise = c.lat_acc_m_s2, c.latency_s, c.speed_rise_m_s2
         self._vcap = self._cruise
         self._t_last = -1
@@ -73,7 +73,7 @@ class AinsController(Controller):
         else:
             px, py = math.sin(dth) / k_now, (1.0 - math.cos(dth)) / k_now
         cth, sth = math.cos(dth), math.sin(dth)
-        look = self._l0 + self._lv * v_now
+        look = self._l0 + (self._lv + self._lq * v_now) * v_now
         prev_x = prev_y = prev_r = math.nan
         gx = gy = math.nan
         far_r = -1.0

@@ -5,8 +5,8 @@ For tuning and fast tests. What the real parts do is approximated here:
   delay before the setpoint goes out, the line-lost rule (`[loop] line_lost_timeout_s`,
   `line_lost_speed_factor`, `reacquire_frames`) and the camera timeout (`[camera] frame_timeout_ms`);
 - the MCU (`mcu/motor_ctrl.c`, `mcu/control.c`): the setpoint's wire quantisation, the speed ramp
-  (accel/decel), the differential mixer with a per-wheel speed PI on a 20 ms encoder window and the
-  dead-band, or the Ackermann servo/ESC pulses, and the command watchdog with failsafe deceleration;
+  (accel/decel), the differential mixer (wheel targets capped at max_speed and each ramped at
+  accel/decel) with a per-wheel speed PI on a 20 ms encoder window and the dead-band, or the Ackermann servo/ESC pulses, and the command watchdog with failsafe deceleration;
 - the link: setpoints lost per `--faults` (link cut, byte loss/corruption: a frame with any hit byte is
   dropped, as the CRC would).
 The full HIL run (`cli.py`) replaces these with the real loop process and the real MCU host build.
@@ -51,6 +51,7 @@ class McuModel:
         self.now_ms = 0
         self.last_feed_ms = 0
         self.integ = [0.0, 0.0]
+        self.wheel_tgt = [0.0, 0.0]   # differential: rate-limited wheel speed targets, mm/s
         self.hist = [[0] * SPEED_WINDOW, [0] * SPEED_WINDOW]
         self.hidx = 0
         self.fill = 0
@@ -118,6 +119,7 @@ class McuModel:
             if self.v_cmd == 0.0:
                 self.state = FAULT
         if self.state not in (ARMED, STOPPING):
+            self.wheel_tgt = [0.0, 0.0]
             self.out = (0, 0)
             return self.out
         db = d.deadband * 1000.0
@@ -134,8 +136,19 @@ class McuModel:
             return self.out
         k = self.target_k * d.track_m * 1000.0 * 0.5
         tl, tr = self.v_cmd * (1 - k), self.v_cmd * (1 + k)
+        # As motor_ctrl.c: neither wheel beyond max_speed (the curvature kept), then each wheel
+        # target through the accel/decel limits (decel: failsafe_decel while stopping on a fault).
+        vmax = d.max_speed_m_s * 1000.0
+        big = max(abs(tl), abs(tr))
+        if big > vmax:
+            tl, tr = tl * vmax / big, tr * vmax / big
+        dec = (d.failsafe_decel_m_s2 if self.state == STOPPING else d.decel_m_s2) * 1000.0
+        self.wheel_tgt[0] = self._ramp(self.wheel_tgt[0], tl, d.accel_m_s2 * 1000.0, dec)
+        self.wheel_tgt[1] = self._ramp(self.wheel_tgt[1], tr, d.accel_m_s2 * 1000.0, dec)
+        tl, tr = self.wheel_tgt
         if self.v_cmd == 0.0:
             self.integ = [0.0, 0.0]
+            self.wheel_tgt = [0.0, 0.0]
             self.out = (0, 0)
             return self.out
         limit = 1000.0 - db
