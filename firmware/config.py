@@ -184,6 +184,23 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
+class MissionConfig:
+    file: str = field()
+    marker_color: str = field()
+    marker_min_across_m: float = rng(0.01, 2.0)
+    marker_max_length_m: float = rng(0.01, 2.0)
+    fork_within_m: float = rng(0.1, 1000.0)
+    marker_within_m: float = rng(0.1, 1000.0)
+    dwell_s: float = rng(0.0, 3600.0)
+    brake_m_s2: float = rng(0.1, 20.0)
+    stop_lag_s: float = rng(0.0, 1.0)
+    odometry_lag_s: float = rng(0.0, 1.0)
+    creep_m_s: float = rng(0.0, 1.0)
+    stop_tolerance_m: float = rng(0.0, 0.5)
+    fork_pass_m: float = rng(0.05, 10.0)
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig
     vision: VisionConfig
@@ -194,6 +211,7 @@ class Config:
     realtime: RealtimeConfig
     gcs: GcsConfig
     control: ControlConfig
+    mission: MissionConfig
     sources: tuple[str, ...] = ()   # the files this was loaded from, defaults first
 
     @property
@@ -347,6 +365,8 @@ def _cross_checks(cfg: Config, origin: dict, default_path: str) -> None:
     x, y, w, h = v.roi
     if w <= 0 or h <= 0 or x + w > cam.width or y + h > cam.height:
         fail("vision.roi", f"{list(v.roi)} does not fit a {cam.width}x{cam.height} frame")
+    if cfg.mission.marker_color not in v.colors:
+        fail("mission.marker_color", f"no colour profile named {cfg.mission.marker_color!r}")
     d = cfg.drive
     if d.servo_min_us >= d.servo_max_us:
         fail("drive.servo_min_us", f"min {d.servo_min_us} >= max {d.servo_max_us}")

@@ -72,6 +72,7 @@ EV_CLEAR = 16
 EV_GC = 17              # arg: objects collected at a safe point
 EV_LINK_STALE = 18      # arg: ms since telemetry
 EV_BUTTON = 19          # arg: the vehicle state when the arm button was pressed
+EV_MISSION = 20         # arg: step | what << 8 | value << 16 (firmware/mission.py pushes it)
 
 _CAMERA_RETRY_MIN_NS = 100_000_000
 _CAMERA_RETRY_MAX_NS = 2_000_000_000
@@ -162,6 +163,8 @@ class VehicleLoop:
         self.link = None
         self.detector = None
         self.controller = None
+        self.mission = None                     # firmware.mission.MissionRunner when [mission] file
+        self._mission_hold = False
         self.scheduler: Scheduler | None = None
         self.frame = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8)
         self.frame_timeout_ns = cfg.camera.frame_timeout_ms * 1_000_000
@@ -213,6 +216,12 @@ class VehicleLoop:
         from firmware.vision import LineDetector       # imported here: its import is the slow one
         self.detector = LineDetector(cfg)
         self.controller = make_controller(cfg)
+        if cfg.mission.file:
+            from firmware.mission import MissionError, MissionRunner, load_mission
+            try:
+                self.mission = MissionRunner(cfg, load_mission(cfg.mission.file, cfg), self.events)
+            except MissionError as exc:
+                raise FatalError(f"[mission] file: {exc}") from exc
         if lp.clock == "sim":
             try:
                 self.bridge = SimBridge.attach(cfg.camera.device, cfg.camera.open_timeout_s)
@@ -333,6 +342,8 @@ class VehicleLoop:
                 ts = 0
             if ts:
                 det = self.detector.detect(self.frame)
+                if self.mission is not None:     # forks, markers: which line the law follows
+                    self.mission.on_frame(det, self.frame, ts, now)
                 self.controller.update(det, self.frame, ts)
                 self.last_frame_ns = now
                 new = True
@@ -348,13 +359,23 @@ class VehicleLoop:
 
         sm = self.sm
         tel = self.link.telemetry
+        m = self.mission
+        if m is not None:
+            m.tick(now, (tel.wheel_left_mm_s + tel.wheel_right_mm_s) * 0.0005)
+            if m.hold != self._mission_hold:     # a station's dwell or a mission fault: hold
+                self._mission_hold = m.hold
+                sm.hold_why = VS.WHY_MISSION_FAULT if m.fault else VS.WHY_STATION
+                sm.request_mode("hold" if m.hold else "follow")
         act = sm.step(now, new, found, self._cam_ok, self._link_ok, self._booted, self._version_ok,
                       tel.state, tel.faults)
         ctl = self.controller
         if sm.speed_factor > 0.0:
             if not sm.hold_curvature:
                 self._held_curv = ctl.curvature_1pm
-            self.speed_mm_s = _i16(ctl.speed_m_s * sm.speed_factor * 1000.0)
+            v = ctl.speed_m_s * sm.speed_factor
+            if m is not None and m.speed_cap_m_s < v:
+                v = m.speed_cap_m_s              # braking to a marker, or stopped by the mission
+            self.speed_mm_s = _i16(v * 1000.0)
             self.curv_per_km = _i16(self._held_curv * 1000.0)
         else:
             self.speed_mm_s = 0
@@ -573,8 +594,32 @@ class VehicleLoop:
             log.info("button: GPIO %d pressed in %s: %s", self.cfg.loop.arm_gpio,
                      VS.STATE_NAMES[arg], "disarm" if arg in VS.ARMED_STATES or arg == VS.ARMING
                      else "arm")
+        elif code == EV_MISSION:
+            self._log_mission(arg)
         elif code == EV_GC:
             log.info("loop: garbage collected at a safe point (%d objects)", arg)
+
+    def _log_mission(self, arg: int) -> None:
+        from firmware import mission as M
+        idx, what, value = arg & 0xFF, arg >> 8 & 0xFF, arg >> 16 & 0xFFFF
+        r = self.mission
+        step = r.steps[idx].describe() if idx < r.n_steps else "end"
+        if what == M.M_STEP:
+            log.info("mission: step %d/%d: %s", idx + 1, r.n_steps, step)
+        elif what == M.M_FORK_TAKEN:
+            log.info("mission: step %d/%d: fork seen, taking the %s line", idx + 1, r.n_steps,
+                     r.sensor.names[value & 0xFF])
+        elif what == M.M_MARKER_SEEN:
+            log.info("mission: step %d/%d: marker seen %d mm ahead: braking", idx + 1, r.n_steps, value)
+        elif what == M.M_STATION:
+            log.info("mission: station %d/%d reached (step %d)", value, r.mission.stations, idx + 1)
+        elif what == M.M_DEPART:
+            log.info("mission: leaving station %d", value)
+        elif what == M.M_FINISHED:
+            log.info("mission: finished: %d/%d stations", value, r.mission.stations)
+        else:
+            log.error("mission: step %d/%d (%s): %s after %.2f m: zero speed, holding", idx + 1,
+                      r.n_steps, step, M.WHAT_NAMES[what], value / 100.0)
 
     def status_text(self, now: int) -> str:
         s = self.scheduler
@@ -593,7 +638,8 @@ class VehicleLoop:
                    s.tick_cpu.percentile_ns(50) // 1000, 100.0 * found / frames if frames else 0.0,
                    frames, s.missed, over, P.STATE_NAMES.get(tel.state, tel.state),
                    _fault_names(tel.faults), tel.out_a, tel.out_b, c.tx_frames, c.rx_frames,
-                   c.rx_errors, c.reconnects, c.io_errors))
+                   c.rx_errors, c.reconnects, c.io_errors)
+                + ("" if self.mission is None else " " + self.mission.status()))
 
     def _status_task(self, now: int) -> None:
         if self._status_t:

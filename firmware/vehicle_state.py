@@ -39,10 +39,11 @@ MODES = {"follow": MODE_FOLLOW, "hold": MODE_HOLD}
 # why a transition happened (packed into the event's arg)
 WHY_NONE, WHY_BOOTED, WHY_ARM_REQ, WHY_MCU_ARMED, WHY_ARM_TIMEOUT, WHY_LINE_LOST, WHY_LINE_SEEN, \
     WHY_LOST_TIMEOUT, WHY_DISARM_REQ, WHY_MCU_DISARMED, WHY_FAULT, WHY_FAULT_CLEAR, WHY_HOLD, \
-    WHY_RELINK = range(14)
+    WHY_RELINK, WHY_STATION, WHY_MISSION_FAULT = range(16)
 WHY_NAMES = ("", "booted", "arm requested", "MCU armed", "MCU did not arm", "line lost",
              "line seen", "line lost too long", "disarm requested", "MCU not armed", "fault",
-             "faults cleared", "hold", "link back: boot again")
+             "faults cleared", "hold", "link back: boot again", "mission: at a station",
+             "mission fault")
 
 _ARM_TIMEOUT_NS = 1_000_000_000     # ARM sent, MCU not ARMED after this: back to READY
 _RETRY_NS = 1_000_000_000           # auto arm / auto clear retry period
@@ -53,7 +54,7 @@ class VehicleStateMachine:
     __slots__ = ("state", "causes", "mode", "speed_factor", "hold_curvature", "found_run",
                  "lost_since_ns", "arm_deadline_ns", "next_auto_ns", "auto_arm", "_req_arm",
                  "_req_disarm", "_req_clear", "_req_mode", "_reacquire", "_lost_timeout_ns",
-                 "_lost_factor", "on_transition", "transitions", "entered_ns")
+                 "_lost_factor", "on_transition", "transitions", "entered_ns", "hold_why")
 
     def __init__(self, cfg: LoopConfig, on_transition=None) -> None:
         self.state = BOOT
@@ -76,6 +77,7 @@ class VehicleStateMachine:
         self.on_transition = on_transition   # fn(old, new, why, causes, t_ns), allocation-free
         self.transitions = 0
         self.entered_ns = 0
+        self.hold_why = WHY_HOLD             # why the next hold happens (the mission sets its own)
 
     # ---- requests (any thread) ---------------------------------------------------------------
 
@@ -187,7 +189,7 @@ class VehicleStateMachine:
                 self._go(READY, WHY_MCU_DISARMED, now)
             elif self.mode == MODE_HOLD:
                 if state != STOPPED:
-                    self._go(STOPPED, WHY_HOLD, now)
+                    self._go(STOPPED, self.hold_why, now)
             elif state == FOLLOWING:
                 if new_frame and not found:
                     self.lost_since_ns = now

@@ -83,8 +83,8 @@ class Course:
     gaps: tuple[Gap, ...]
     wear: float
     distractors: tuple[Distractor, ...]
-    branches: tuple[Any, ...]     # reserved for the junction issue: accepted, kept, not rendered
-    markers: tuple[Any, ...]      # reserved for the marker issue: accepted, kept, not rendered
+    branches: tuple[Any, ...]     # tests/hil_sim/branches.py Branch: lines leaving a parent line
+    markers: tuple[Any, ...]      # tests/hil_sim/branches.py Marker: station crossbars
     seed: int
     # Sampled centreline (filled by __post_init__): points, distance along, heading, curvature.
     xy: np.ndarray = field(repr=False, compare=False, default=None)      # type: ignore[assignment]
@@ -270,32 +270,35 @@ def parse_course(data: Any, path: str = "<course>") -> Course:
         fail("line_color", f"expected one of {', '.join(TAPE_BGR)}, got {color!r}")
     line_bgr = _bgr(data["line_bgr"], "line_bgr", fail) if "line_bgr" in data else TAPE_BGR[color]
 
-    segs = data["segments"]
-    if not isinstance(segs, list) or not segs:
-        fail("segments", "expected a non-empty list of segments")
-    segments = []
-    for n, seg in enumerate(segs):
-        where = f"segments[{n}]"
-        if not isinstance(seg, dict) or len(seg) != 1:
-            fail(where, f'expected one of {{"straight": m}} or {{"arc": {{"radius": m, "angle_deg": deg}}}}, '
-                        f"got {seg!r}")
-        (kind, val), = seg.items()
-        if kind == "straight":
-            segments.append(("straight", _num(val, where + ".straight", fail, 0.0, 1000.0, lo_open=True), 0.0))
-        elif kind == "arc":
-            _obj(val, where + ".arc", fail, {"radius", "angle_deg"})
-            for k in ("radius", "angle_deg"):
-                if k not in val:
-                    fail(f"{where}.arc.{k}", "missing (required)")
-            radius = _num(val["radius"], where + ".arc.radius", fail, 0.0, 1000.0, lo_open=True)
-            if radius < width:
-                fail(where + ".arc.radius", f"{radius:g} m is tighter than the tape is wide ({width:g} m)")
-            angle = _num(val["angle_deg"], where + ".arc.angle_deg", fail, -360.0, 360.0)
-            if angle == 0.0:
-                fail(where + ".arc.angle_deg", "must not be 0")
-            segments.append(("arc", radius, angle))
-        else:
-            fail(where, f"unknown segment type {kind!r} (expected straight or arc)")
+    def parse_segments(segs: Any, where_list: str) -> list:
+        if not isinstance(segs, list) or not segs:
+            fail(where_list, "expected a non-empty list of segments")
+        segments = []
+        for n, seg in enumerate(segs):
+            where = f"{where_list}[{n}]"
+            if not isinstance(seg, dict) or len(seg) != 1:
+                fail(where, f'expected one of {{"straight": m}} or {{"arc": {{"radius": m, "angle_deg": deg}}}}, '
+                            f"got {seg!r}")
+            (kind, val), = seg.items()
+            if kind == "straight":
+                segments.append(("straight", _num(val, where + ".straight", fail, 0.0, 1000.0, lo_open=True), 0.0))
+            elif kind == "arc":
+                _obj(val, where + ".arc", fail, {"radius", "angle_deg"})
+                for k in ("radius", "angle_deg"):
+                    if k not in val:
+                        fail(f"{where}.arc.{k}", "missing (required)")
+                radius = _num(val["radius"], where + ".arc.radius", fail, 0.0, 1000.0, lo_open=True)
+                if radius < width:
+                    fail(where + ".arc.radius", f"{radius:g} m is tighter than the tape is wide ({width:g} m)")
+                angle = _num(val["angle_deg"], where + ".arc.angle_deg", fail, -360.0, 360.0)
+                if angle == 0.0:
+                    fail(where + ".arc.angle_deg", "must not be 0")
+                segments.append(("arc", radius, angle))
+            else:
+                fail(where, f"unknown segment type {kind!r} (expected straight or arc)")
+        return segments
+
+    segments = parse_segments(data["segments"], "segments")
 
     start = (0.0, 0.0, 0.0)
     if "start" in data:
@@ -367,12 +370,8 @@ def parse_course(data: Any, path: str = "<course>") -> Course:
                                       _num(d["width_m"], w + ".width_m", fail, 0.0, 10.0, lo_open=True),
                                       _num(d.get("angle_deg", 0.0), w + ".angle_deg", fail), dc))
 
-    reserved = {}
-    for key in ("branches", "markers"):
-        val = data.get(key, [])
-        if not isinstance(val, list):
-            fail(key, "expected a list (reserved for junctions and markers; accepted and ignored for now)")
-        reserved[key] = tuple(val)
+    from tests.hil_sim.branches import parse_branches       # docs/hil.md: branches and markers
+    branches, markers = parse_branches(data, width, TAPE_BGR, parse_segments, _num, _obj, fail)
     seed = data.get("seed", 1)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         fail("seed", f"expected a non-negative integer, got {seed!r}")
@@ -382,7 +381,7 @@ def parse_course(data: Any, path: str = "<course>") -> Course:
                     floor_texture=texture, texture_scale_m=tex_scale, texture_contrast=tex_contrast,
                     brightness=brightness, gradient_per_m=gradient, shadows=tuple(shadows),
                     gaps=tuple(gaps), wear=wear, distractors=tuple(distractors),
-                    branches=reserved["branches"], markers=reserved["markers"], seed=seed)
+                    branches=branches, markers=markers, seed=seed)
     for n, g in enumerate(course.gaps):
         if g.at_m > course.length_m:
             fail(f"gaps[{n}].at_m", f"{g.at_m:g} m is beyond the end of the course ({course.length_m:.2f} m)")

@@ -58,7 +58,7 @@ class Renderer:
         self.line_fill = np.empty((h, w, 3), np.uint8)
         self.line_fill[:] = course.line_bgr
         self.color_fill = {}
-        for name in self.distractor_colors:
+        for name in sorted(set(self.distractor_colors) | {t[0] for t in self.branch_tapes}):
             img = np.empty((h, w, 3), np.uint8)
             img[:] = TAPE_BGR[name]
             self.color_fill[name] = img
@@ -123,17 +123,29 @@ class Renderer:
         self.chunk_start = starts
         centres = np.array([c.xy[i:i + CHUNK_PTS + 1].mean(axis=0) for i in starts])
         self.chunk_centre = centres
-        self.distractor_colors = sorted({d.color for d in c.distractors})
+        # Station markers (tests/hil_sim/branches.py) are drawn like distractors, after the tapes.
+        from tests.hil_sim.branches import Lines, marker_rects
+        rects = [(d.x, d.y, d.length_m, d.width_m, d.angle_deg, d.color) for d in c.distractors]
+        rects += marker_rects(c)
+        self.distractor_colors = sorted({r[5] for r in rects})
         self.distractor_polys = []
-        for d in c.distractors:
-            a = math.radians(d.angle_deg)
-            ux, uy = math.cos(a) * d.length_m / 2, math.sin(a) * d.length_m / 2
-            vx, vy = -math.sin(a) * d.width_m / 2, math.cos(a) * d.width_m / 2
-            corners = np.array([[d.x + ux + vx, d.y + uy + vy], [d.x - ux + vx, d.y - uy + vy],
-                                [d.x - ux - vx, d.y - uy - vy], [d.x + ux - vx, d.y + uy - vy]])
+        for x, y, length, width, angle, color in rects:
+            a = math.radians(angle)
+            ux, uy = math.cos(a) * length / 2, math.sin(a) * length / 2
+            vx, vy = -math.sin(a) * width / 2, math.cos(a) * width / 2
+            corners = np.array([[x + ux + vx, y + uy + vy], [x - ux + vx, y - uy + vy],
+                                [x - ux - vx, y - uy - vy], [x + ux - vx, y + uy - vy]])
             # Subdivide the edges so the depth clip below keeps a partly visible patch.
             dense = np.vstack([np.linspace(corners[k], corners[(k + 1) % 4], 20, endpoint=False) for k in range(4)])
-            self.distractor_polys.append((d.color, dense))
+            self.distractor_polys.append((color, dense))
+        # Branch tapes: (colour, left edge, right edge, chunk starts, chunk centres), drawn after the line.
+        self.branch_tapes = []
+        for b in c.branches:
+            line = Lines(c).lines[b.name]
+            nb = np.column_stack([-np.sin(line["heading"]), np.cos(line["heading"])]) * (c.line_width_m / 2.0)
+            st = np.arange(0, len(line["s"]), CHUNK_PTS)
+            cen = np.array([line["xy"][i:i + CHUNK_PTS + 1].mean(axis=0) for i in st])
+            self.branch_tapes.append((b.color, line["xy"] + nb, line["xy"] - nb, st, cen))
 
     # ---- per frame -----------------------------------------------------------------------------
 
@@ -216,6 +228,20 @@ class Renderer:
         img = self.frame
         np.copyto(img, self.floor_view)
         self._blend(self.line_fill, self.mask, self.wear)
+        for color, L0, R0, starts, centres in self.branch_tapes:
+            d2 = (centres[:, 0] - vx) ** 2 + (centres[:, 1] - vy) ** 2
+            near = np.flatnonzero(d2 < 1.5 ** 2)
+            if not len(near):
+                continue
+            self.mask[:] = 0
+            for k in near:
+                a = starts[k]
+                b = min(len(L0), a + CHUNK_PTS + 1)
+                L, R = L0[a:b], R0[a:b]
+                depth_l = m.depth(ch * (L[:, 0] - x) + sh * (L[:, 1] - y), 0.0)
+                depth_r = m.depth(ch * (R[:, 0] - x) + sh * (R[:, 1] - y), 0.0)
+                self._fill_runs(self.mask, H, L, R, (depth_l > MIN_DEPTH_M) & (depth_r > MIN_DEPTH_M))
+            self._blend(self.color_fill[color], self.mask, self.wear)
         for color in self.distractor_colors:
             dm = self.dmask
             dm[:] = 0

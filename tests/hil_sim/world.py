@@ -35,7 +35,9 @@ class World:
         cv2.setNumThreads(1)
         self.t_us = 0
         self.vehicle = Vehicle(cfg.drive, course.start, plant, seed)
-        self.recorder = Recorder(course)
+        from tests.hil_sim.delivery import Delivery    # branches + a mission: measure on its route
+        self.delivery = Delivery(course, cfg)
+        self.recorder = Recorder(self.delivery.route_course)
         self.camera = camera
         self.tape_on = course.tape_mask()
         self.frame_period_us = int(round(1e6 / cfg.camera.fps))
@@ -49,7 +51,7 @@ class World:
             self.buffers = [np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8) for _ in range(n)]
             self._next_buf = 0
         speed = max(0.2, cfg.loop.speed_m_s)
-        self.max_time_s = max_time_s or (3.0 * course.length_m / speed + 20.0)
+        self.max_time_s = max_time_s or (3.0 * self.recorder.course.length_m / speed + 20.0)
         self._sample_every = int(round(SAMPLE_PERIOD_S * 1e6 / STEP_US))
         self._steps = 0
         self._rest_since_us: int | None = None
@@ -137,6 +139,8 @@ class World:
             "rest_after_fault_s": (round(self.rest_after_fault_s, 4)
                                    if self.rest_after_fault_s is not None else None),
         }
+        if self.delivery.active:
+            base.update(self.delivery.outcome(r))
         if extra:
             base.update(extra)
         return r.report(base)
