@@ -100,3 +100,37 @@ def test_ideal_vehicle_stops_on_every_marker():
     assert len(stops) == 3
     for got, exp in zip(stops, want):
         assert abs(got - exp) < 0.03, (stops, want)
+
+
+def test_mission_work_per_frame_does_not_grow_memory(renderer):
+    import tracemalloc
+    cfg = load_config()
+    runner = MissionRunner(cfg, load_mission("tests/hil_sim/missions/delivery.toml", cfg))
+    det = LineDetector(cfg)
+    frames = [renderer.render(x, 0.0, 0.0).copy() for x in (0.7, 0.9, 1.7, 1.9)]   # marker, fork
+    t = 0
+
+    def work(n):
+        nonlocal t
+        for i in range(n):
+            f = frames[i % len(frames)]
+            t += 33_000_000
+            runner.on_frame(det.detect(f), f, t, t)
+            runner.tick(t, 0.5)
+            runner.odo_m = 0.0                       # stay inside the step's window
+            runner.step_odo = 0.0
+
+    work(50)
+    tracemalloc.start()
+    work(50)
+    snap0 = tracemalloc.take_snapshot()
+    base, _ = tracemalloc.get_traced_memory()
+    tracemalloc.reset_peak()
+    work(400)
+    _, peak = tracemalloc.get_traced_memory()
+    snap1 = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    net = sum(s.size_diff for s in snap1.compare_to(snap0, "lineno"))
+    print("mission alloc: net %d B over 400 frames, peak %d B" % (net, peak - base))
+    assert net < 4096, net                       # no growth per frame (400 frames)
+    assert peak - base < 64 * 1024, peak - base  # nothing frame-sized: OpenCV's small stats tables only

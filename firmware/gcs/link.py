@@ -448,6 +448,8 @@ class GcsLink:
             for f in old.faults:
                 if f not in s.faults:
                     self._text(SEV_INFO, f"fault cleared: {f}")
+        if s.mission_text != old.mission_text and s.mission_text:
+            self._text(SEV_CRITICAL if "FAULT" in s.mission_text else SEV_INFO, s.mission_text)
         if s.mcu_faults != old.mcu_faults and s.mcu_faults & ~old.mcu_faults:
             self._text(SEV_CRITICAL, f"MCU fault bits 0x{s.mcu_faults:04x}")
 
@@ -478,6 +480,9 @@ class GcsLink:
                             ("CURV", s.curvature), ("SPEED", s.speed_m_s),
                             ("LINE_FOUND", s.line_found_ratio), ("JITTER_US", s.loop_jitter_us)):
             c.named_value_float_send(t, name.encode(), float(value))
+        if s.mission_step:                       # a mission is loaded (docs/missions.md)
+            c.named_value_float_send(t, b"MIS_STEP", float(s.mission_step))
+            c.named_value_float_send(t, b"MIS_STN", float(s.mission_stations))
 
     def _send_autopilot_version(self) -> None:
         caps = mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST

@@ -62,7 +62,8 @@ class LoopPort:
             mcu_length_errors=tel.length_errors if tel is not None else 0,
             mcu_unknown_types=tel.unknown_types if tel is not None else 0,
             mcu_stale_seq=tel.stale_seq if tel is not None else 0,
-            mcu_watchdog_trips=tel.watchdog_trips if tel is not None else 0)
+            mcu_watchdog_trips=tel.watchdog_trips if tel is not None else 0,
+            **_mission(getattr(lp, "mission", None)))
 
     def _why_not(self) -> str:
         sm = self.loop.sm
@@ -107,3 +108,19 @@ class LoopPort:
             self.loop.request_disarm()
         else:
             self.loop.request_mode("hold")
+
+
+def _mission(m: Any) -> dict:
+    """The mission fields of the snapshot (firmware/mission.py MissionRunner, or None)."""
+    if m is None:
+        return {}
+    from firmware.mission import WHAT_NAMES
+    idx, n = m.index, m.n_steps                  # read once: the tick moves them meanwhile
+    if m.fault:
+        text = "mission %s (step %d/%d)" % (WHAT_NAMES[m.fault], idx + 1, n)
+    elif m.done or not 0 <= idx < n:
+        text = "mission finished: %d stations" % m.stations
+    else:
+        text = "mission step %d/%d: %s" % (idx + 1, n, m.steps[idx].describe())
+    return {"mission_step": max(1, min(idx + 1, n)), "mission_stations": m.stations,
+            "mission_text": text}

@@ -36,6 +36,9 @@ class VehicleSnapshot:
     mcu_unknown_types: int = 0
     mcu_stale_seq: int = 0
     mcu_watchdog_trips: int = 0
+    mission_step: int = 0          # current mission step, 1-based (0 = no mission); NAMED_VALUE MIS_STEP
+    mission_stations: int = 0      # stations reached; NAMED_VALUE MIS_STN
+    mission_text: str = ""         # "step 3/7: fork: take blue", "finished", "FAULT: ..."; a STATUSTEXT on change
 
 
 class VehiclePort(Protocol):

@@ -1,0 +1,23 @@
+"""The mission on the MAVLink link: the snapshot's mission fields (STATUSTEXT on change, NAMED_VALUE
+MIS_STEP / MIS_STN) from a MissionRunner."""
+from firmware import mission as M
+from firmware.config import load_config
+from firmware.gcs.loop_port import _mission
+from firmware.gcs.port import VehicleSnapshot
+from firmware.mission import MissionRunner, load_mission
+
+CFG = load_config()
+
+
+def test_snapshot_mission_fields():
+    assert _mission(None) == {} and VehicleSnapshot().mission_step == 0
+    r = MissionRunner(CFG, load_mission("tests/hil_sim/missions/no_green.json", CFG))
+    f = _mission(r)
+    assert f == {"mission_step": 2, "mission_stations": 0,
+                 "mission_text": "mission step 2/3: fork: take green (within 3.5 m)"}
+    r.tick(0, 0.5)
+    r.tick(8_000_000_000, 0.5)                   # 4 m at 0.5 m/s: no green fork
+    assert r.fault == M.M_FAULT_FORK and r.hold and r.speed_cap_m_s == 0.0
+    f = _mission(r)
+    assert f["mission_text"] == "mission FAULT: no fork (step 2/3)"
+    assert VehicleSnapshot(**f).mission_text == f["mission_text"]
