@@ -61,3 +61,24 @@ def test_branch_colour_that_never_comes_is_a_mission_fault_and_a_stop(tmp_path):
     assert "state FOLLOWING -> STOPPED (mission fault)" in log
     assert "mission=FAULT(FAULT: no fork)" in log
     assert rep["mcu_faults"] == 0
+
+
+def test_marker_missed_is_a_mission_fault_and_a_stop(tmp_path):
+    rep, log = run(tmp_path, "marker_missed.toml", 0.5)
+    assert not rep["completed"] and rep["end_reason"] == "stopped", rep
+    assert rep["mission_fault_expected"] == "marker" and rep["stations_reached"] == 0
+    assert 0.5 <= rep["distance_m"] <= 0.65, rep["distance_m"]
+    assert "FAULT: marker missed after 0.50 m: zero speed, holding" in log
+    assert "state FOLLOWING -> STOPPED (mission fault)" in log
+
+
+def test_a_bad_mission_file_stops_the_start_with_one_line(tmp_path):
+    import subprocess
+    import sys
+    cfg = tmp_path / "v.toml"
+    cfg.write_text('[mission]\nfile = "%s"\n' % (tmp_path / "none.toml"))
+    p = subprocess.run([sys.executable, "-m", "firmware", "--config", str(cfg)], capture_output=True,
+                       text=True, timeout=60, cwd=str(Path(__file__).resolve().parents[1]))
+    assert p.returncode == 1
+    assert "start: [mission] file: %s: no such mission file" % (tmp_path / "none.toml") in p.stderr
+    assert "Traceback" not in p.stderr

@@ -134,3 +134,10 @@ def test_mission_work_per_frame_does_not_grow_memory(renderer):
     print("mission alloc: net %d B over 400 frames, peak %d B" % (net, peak - base))
     assert net < 4096, net                       # no growth per frame (400 frames)
     assert peak - base < 64 * 1024, peak - base  # nothing frame-sized: OpenCV's small stats tables only
+
+
+def test_marker_not_found_within_the_window_is_a_fault():
+    from firmware import mission as M
+    runner, stops = drive("tests/hil_sim/missions/marker_missed.toml", 0.5)
+    assert runner.fault == M.M_FAULT_MARKER and runner.hold and runner.speed_cap_m_s == 0.0
+    assert runner.stations == 0 and 0.5 <= runner.odo_m <= 0.55
