@@ -43,6 +43,7 @@ class Rig:
         self._t = time.monotonic()
         self._next_sp = 0.0
         self.max_gap = 0.0                   # longest wall-clock gap between two plant steps
+        self.skew = []                       # wall - MCU clock at each PLANT_OUT (QEMU late if it grows)
         mcu.send_plant(0, 0)
 
     def run(self, seconds: float, until=None) -> bool:
@@ -53,6 +54,7 @@ class Rig:
             if out is not None:
                 self.out = out
                 self.outs.append(out)
+                self.skew.append(now - out.time_us * 1e-6)
             a, b = (self.out.out_a, self.out.out_b) if self.out else (0, 0)
             self.max_gap = max(self.max_gap, now - self._t)
             self.vehicle.step(a, b, min(now - self._t, 0.05))
@@ -93,12 +95,15 @@ def test_pi_loop_reaches_the_commanded_wheel_speed(rig):
     for _ in range(3):                  # a window in which this (free-running) plant kept pace
         n0, path0, t0 = len(rig.tel), rig.vehicle.path_m, time.monotonic()
         rig.max_gap = 0.0
+        rig.skew = []
         rig.run(2.0)
-        if rig.max_gap < 0.05:
+        qemu_late = max(rig.skew) - min(rig.skew) if rig.skew else 1.0
+        if rig.max_gap < 0.05 and qemu_late < 0.05:
             break
-        print("plant loop starved for %.0f ms (busy host): measuring again" % (rig.max_gap * 1000))
+        print("plant loop gap %.0f ms, QEMU late by up to %.0f ms (busy host): measuring again"
+              % (rig.max_gap * 1000, qemu_late * 1000))
     else:
-        pytest.fail("the host never gave this realtime plant loop 2 s without a 50 ms gap")
+        pytest.fail("the host never gave this realtime loop (plant and QEMU) 2 s without a 50 ms stall")
     late = rig.tel[n0:]
     model_speed = (rig.vehicle.path_m - path0) / (time.monotonic() - t0)
     assert len(late) > 20, "no telemetry while driving"

@@ -98,16 +98,15 @@ void USART2_IRQHandler(void)
 /* The clock: TIM2 free-running at 1 MHz (QEMU computes CNT from its own clock, so it does not drift
  * when the host delays the guest; measured: its timer clock is 1 GHz, not the chip's 84 MHz),
  * extended to 64 bit here; SysTick calls this every millisecond, far inside the 71-minute wrap.
- * Gaps longer than QEMU_STALL_US between two reads (the guest was not scheduled) count only
- * QEMU_STALL_US. QMP stop/cont need no such care: QEMU's virtual clock stops with the guest.
+ * (A starved QEMU process shows as late ticks that then catch up, as on a busy chip; QMP stop/cont
+ * need no care: QEMU's virtual clock stops with the guest.)
  * Hold: a PLANT_IN with hold_ms != 0 (offset 28) lets the clock run up to that millisecond and
  * stop there until a later record moves it on; the control ticks, the command watchdog and the
  * plant-loss timer all stand still meanwhile. A simulator slower than realtime paces the firmware
  * with it this way (hil_sim run --mcu qemu), so its lateness never reaches the MCU as lost time. */
 static uint32_t clock_last;
 static uint64_t clock_high;
-static uint64_t clock_raw_last;
-static uint64_t clock_skew;      /* time the guest did not run (host starvation), not counted */
+static uint64_t clock_skew;      /* time held at a grant (hold_ms), not counted */
 static uint64_t clock_out_last;  /* the last time returned: the clock never goes back */
 static volatile uint32_t clock_hold_ms; /* PLANT_IN hold_ms: the clock stops there (0: runs free) */
 
@@ -121,7 +120,6 @@ static void clock_init(void)
     TIM_CNT(TIM2_BASE) = 0u;
     clock_last = 0u;
     clock_high = 0u;
-    clock_raw_last = 0u;
     clock_skew = 0u;
     clock_out_last = 0u;
     clock_hold_ms = 0u;
@@ -138,14 +136,6 @@ uint64_t qemu_clock_us(void)
     }
     clock_last = cnt;
     uint64_t raw = clock_high | cnt;
-    if (raw - clock_raw_last > QEMU_STALL_US) {
-        /* SysTick calls this every millisecond while the guest runs: a longer gap means QEMU was not
-         * scheduled (its clock is the host's and ran on). Count only QEMU_STALL_US of it, so late
-         * ticks still catch up but a starved emulator does not look like a firmware that stopped
-         * for that long (its command watchdog would trip on the emulator's account). */
-        clock_skew += raw - clock_raw_last - QEMU_STALL_US;
-    }
-    clock_raw_last = raw;
     uint64_t us = raw - clock_skew;
     uint32_t hold = clock_hold_ms;
     if (hold != 0u) {

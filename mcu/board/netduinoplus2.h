@@ -7,7 +7,6 @@
 #include <stdint.h>
 
 #define QEMU_PLANT_TIMEOUT_MS 500u  /* no PLANT_IN for this long (after the first) -> PLANT_LOST */
-#define QEMU_STALL_US 20000u       /* a longer gap in the guest's run (host starvation) is not counted */
 #define QEMU_PLANT_EXTRAP_MAX_US 30000u /* encoder extrapolation from the last PLANT_IN, at most */
 
 void qemu_plant_init(void);                                /* USART2 on, RX interrupt, TIM2 clock; battery 12 V */
