@@ -114,3 +114,16 @@ def test_reconnect_after_qemu_restart(tmp_path, image):
                 second.stop()
     finally:
         first.stop()
+
+
+def test_runner_is_realtime_only(mcu):
+    from tests.hil_sim.mcu_runner import McuError
+    with pytest.raises(McuError, match="realtime only"):
+        mcu.step(1000, 0, 0)
+    with pytest.raises(ValueError, match="realtime only"):
+        QemuMcu(mcu.workdir, clock="lockstep")
+    assert mcu.running() and os.path.islink(mcu.link_path)
+    assert os.readlink(mcu.link_path) == mcu.uart_slave
+    rc = mcu.stop()
+    assert rc in (0, -15) and mcu.stop() == rc           # SIGTERM; safe twice
+    assert not os.path.lexists(mcu.link_path)
