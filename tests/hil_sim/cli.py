@@ -120,6 +120,12 @@ def summary(rep: dict) -> str:
         + (f"{rep['path_excess_pct']:+.2f} %" if rep.get("path_excess_pct") is not None else "n/a")
         + f", MCU faults 0x{rep['mcu_faults']:04x}, slide {rep['slide_s']:.2f} s",
     ]
+    if rep.get("mission"):                   # docs/missions.md
+        errs = ", ".join("n/a" if e is None else f"{e * 1000:+.1f}" for e in rep["stop_errors_m"])
+        lines.append(f"  mission {rep['mission']!r}: route {' > '.join(['main'] + rep['mission_route'])}, "
+                     f"driven {' > '.join(rep['path_taken'])}, stations {rep['stations_reached']}/"
+                     f"{rep['stations_expected']} (stop error mm: {errs or 'none'})"
+                     + (f", expected fault: {rep['mission_fault_expected']}" if rep["mission_fault_expected"] else ""))
     if rep.get("faults_spec"):
         rest = rep.get("rest_after_fault_s")
         lines.append(f"  faults {rep['faults_spec']!r}: at rest "
