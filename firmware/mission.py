@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from firmware.config import Config
+from firmware.vision.forks import SIDE_LEFT, SIDE_NEAREST, SIDE_RIGHT, RouteSensor
 
 FOLLOW, FORK, STATION, FINISH = range(4)
 KIND_NAMES = ("follow", "fork", "station", "finish")
@@ -175,10 +176,9 @@ class MissionRunner:
                  "step_odo", "pass_until", "current", "prefer", "side", "speed_cap_m_s", "hold",
                  "fault", "done", "stations", "marker_rem_m", "_last_ns", "_v", "_brake", "_lag",
                  "_creep", "_tol", "_pass_m", "_clear_m", "_dwell_until", "_color_index",
-                 "_station_odo", "stop_errors_m", "_marker_cold", "marker_at_m", "_odo_lag")
+                 "stop_errors_m", "_marker_cold", "marker_at_m", "_odo_lag")
 
     def __init__(self, cfg: Config, mission: Mission, events=None) -> None:
-        from firmware.vision.forks import SIDE_NEAREST, RouteSensor
         m = cfg.mission
         self.mission = mission
         self.steps = mission.steps
@@ -198,7 +198,6 @@ class MissionRunner:
         self.reset()
 
     def reset(self) -> None:
-        from firmware.vision.forks import SIDE_NEAREST
         self.index = -1
         self.phase = _SEEK
         self.odo_m = 0.0
@@ -218,7 +217,6 @@ class MissionRunner:
         self._last_ns = -1
         self._v = 0.0
         self._dwell_until = 0
-        self._station_odo = 0.0
         self._next(0)
 
     # ---- step sequencing ---------------------------------------------------------------------
@@ -274,7 +272,6 @@ class MissionRunner:
 
     def on_frame(self, det, frame, capture_ns: int, now: int) -> None:
         """Sense forks and markers, decide at forks, and point `det` at the line to follow."""
-        from firmware.vision.forks import SIDE_LEFT, SIDE_NEAREST, SIDE_RIGHT
         sen = self.sensor
         sen.update(frame)
         st = self.step
@@ -348,7 +345,7 @@ class MissionRunner:
                 if self.prefer >= 0:
                     self.current = self.prefer
                 self.prefer = -1
-                self.side = 0
+                self.side = SIDE_NEAREST
                 self._next(now)
         elif st.kind == STATION:
             ph = self.phase
