@@ -31,6 +31,8 @@ GECOS = "AINS vehicle program"
 GROUPS = ("dialout", "video", "gpio")   # serial ports, cameras, GPIO (Raspberry Pi OS only)
 # Paths systemd's ProtectHome= hides; a checkout there is bound back in read-only.
 HOME_PREFIXES = (PurePosixPath("/home"), PurePosixPath("/root"), PurePosixPath("/run/user"))
+# PrivateTmp= gives the service empty /tmp and /var/tmp: a checkout there must be bound back too
+HIDDEN_PREFIXES = HOME_PREFIXES + (PurePosixPath("/tmp"), PurePosixPath("/var/tmp"))
 
 # The keys an operator usually changes, copied (commented) into the overlay with their defaults.
 OPERATOR_KEYS: dict[str, tuple[str, ...]] = {
@@ -121,7 +123,7 @@ def _systemd_running(t: Target) -> bool:
 # ---- the unit ------------------------------------------------------------------------------------
 
 def _hidden(path: PurePosixPath) -> bool:
-    return any(path.is_relative_to(h) for h in HOME_PREFIXES)
+    return any(path.is_relative_to(h) for h in HIDDEN_PREFIXES)
 
 
 def render_unit(template: str, *, python: PurePosixPath, workdir: PurePosixPath, user: str,
@@ -152,7 +154,8 @@ def render_unit(template: str, *, python: PurePosixPath, workdir: PurePosixPath,
         elif key == "User":
             line = f"User={user}"
         elif key == "ProtectHome" and binds:
-            # The checkout is under a home directory: hide the homes but bind the checkout back.
+            # The checkout is under a home directory or a temporary directory: hide the homes
+            # (and keep /tmp private) but bind the checkout back.
             line = "ProtectHome=tmpfs\nBindReadOnlyPaths=" + " ".join(binds)
         out.append(line)
     return "\n".join(out) + "\n"

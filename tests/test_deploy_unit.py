@@ -106,6 +106,15 @@ def test_checkout_under_home_is_bound_back_read_only(tmp_path: Path) -> None:
     assert _analyze("verify", str(path)).returncode == 0
 
 
+def test_checkout_under_tmp_survives_private_tmp() -> None:
+    """PrivateTmp= hides /tmp from the service: a checkout there is bound back like a home one."""
+    text = install.render_unit(install.TEMPLATE.read_text(), python=PurePosixPath("/tmp/ci/.venv/bin/python"),
+                               workdir=PurePosixPath("/tmp/ci"), user="ains",
+                               overlay=PurePosixPath("/etc/ains/config.toml"), source=install.TEMPLATE)
+    assert "\nPrivateTmp=yes\n" in text
+    assert "ProtectHome=tmpfs\nBindReadOnlyPaths=/tmp/ci\n" in text
+
+
 def test_interpreter_under_root_is_bound_back_too() -> None:
     """A venv made from a pyenv python in /root loads its libraries from there."""
     text = install.render_unit(install.TEMPLATE.read_text(), python=PurePosixPath("/opt/ains/.venv/bin/python"),
