@@ -10,6 +10,10 @@ need arm-none-eabi-gcc gcc-arm-none-eabi
 [ -e /usr/lib/arm-none-eabi/newlib/libc.a ] || [ -e /usr/lib/arm-none-eabi/lib/libc.a ] || pkgs="$pkgs libnewlib-arm-none-eabi"
 need qemu-system-arm qemu-system-arm
 need clang clang
+# the fuzzer and sanitizer runtimes are only a Recommends of clang, which --no-install-recommends skips
+if ! command -v clang >/dev/null 2>&1 || [ ! -e "$(clang -print-file-name=libclang_rt.fuzzer-$(uname -m).a)" ]; then
+    pkgs="$pkgs libclang-rt-dev"
+fi
 need stm32flash stm32flash
 need socat socat
 need systemd-analyze systemd
