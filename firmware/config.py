@@ -163,6 +163,8 @@ class GcsConfig:
     timeout_s: float = rng(0.2, 60.0)
     failsafe_action: str = choice("hold", "stop")
     manual_timeout_s: float = rng(0.05, 10.0)
+    manual_speed_m_s: float = rng(0.0, 10.0)
+    manual_curvature_1pm: float = rng(0.0, 20.0)
     key_file: str = field()
     param_file: str = field()
 

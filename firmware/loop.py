@@ -73,6 +73,8 @@ EV_GC = 17              # arg: objects collected at a safe point
 EV_LINK_STALE = 18      # arg: ms since telemetry
 EV_BUTTON = 19          # arg: the vehicle state when the arm button was pressed
 EV_MISSION = 20         # arg: step | what << 8 | value << 16 (firmware/mission.py pushes it)
+EV_RETUNE = 21          # a ground station's tuning adopted; arg: MCU parameters sent
+EV_PARAM_REFUSED = 22   # a PARAM_ACK that is not OK; arg: id | status << 8 (value in the ack)
 
 _CAMERA_RETRY_MIN_NS = 100_000_000
 _CAMERA_RETRY_MAX_NS = 2_000_000_000
@@ -168,6 +170,7 @@ class VehicleLoop:
         self.scheduler: Scheduler | None = None
         self.frame = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8)
         self.frame_timeout_ns = cfg.camera.frame_timeout_ms * 1_000_000
+        self._manual_timeout_ns = int(cfg.gcs.manual_timeout_s * 1e9)
         self.last_frame_ns = 0
         self.frames = 0
         self.found_frames = 0
@@ -199,6 +202,13 @@ class VehicleLoop:
         self.settled_ns = 0
         self.settled_ticks = 0
         self._reset_pending = False
+        # MANUAL mode: the ground station's stick (speed, steer in −1..1, monotonic ns received),
+        # one tuple stored by the GCS thread, read whole by the tick
+        self.manual = (0.0, 0.0, 0)
+        self._retune = None                     # (cfg, detector, controller) from retune()
+        self.retunes = 0
+        self.retune_sent = 0                    # [drive] values sent to the MCU by retunes
+        self._param_acks = 0
 
     # ---- start-up (allocates freely) ---------------------------------------------------------
 
@@ -320,6 +330,27 @@ class VehicleLoop:
     def request_clear(self) -> None:
         self.sm.request_clear()
 
+    def set_manual(self, speed: float, steer: float, t_ns: int) -> None:
+        """The ground station's stick, used in MANUAL mode (any thread; one attribute store)."""
+        self.manual = (speed, steer, t_ns)
+
+    def retune(self, cfg: Config) -> None:
+        """Adopt a validated new configuration between ticks (a ground station's PARAM_SET).
+
+        Called from another thread: the new detector and controller are built and warmed up here,
+        off the tick, and handed over with one attribute store; the link task swaps them in, sends
+        the MCU the [drive] values that changed and retunes the state machine's line-lost
+        behaviour. The controller keeps its last outputs, so the vehicle does not lurch.
+        """
+        from firmware.vision import LineDetector
+        det = LineDetector(cfg)
+        ctl = make_controller(cfg)
+        blank = np.zeros_like(self.frame)
+        for _ in range(3):
+            ctl.update(det.detect(blank), blank, 0)
+        ctl.reset()
+        self._retune = (cfg, det, ctl)
+
     def request_stop(self) -> None:
         """End the run (signal handlers call this): zero speed and DISARM follow in shutdown()."""
         if self.scheduler is not None:
@@ -369,7 +400,14 @@ class VehicleLoop:
         act = sm.step(now, new, found, self._cam_ok, self._link_ok, self._booted, self._version_ok,
                       tel.state, tel.faults)
         ctl = self.controller
-        if sm.speed_factor > 0.0:
+        if sm.state == VS.MANUAL:
+            speed, steer, t_ns = self.manual
+            if _mono() - t_ns > self._manual_timeout_ns:
+                speed = steer = 0.0             # the stick went quiet: stop (the GCS link says so too)
+            g = self.cfg.gcs
+            self.speed_mm_s = _i16(speed * g.manual_speed_m_s * 1000.0)
+            self.curv_per_km = _i16(-steer * g.manual_curvature_1pm * 1000.0)   # right = negative κ
+        elif sm.speed_factor > 0.0:
             if not sm.hold_curvature:
                 self._held_curv = ctl.curvature_1pm
             v = ctl.speed_m_s * sm.speed_factor
@@ -443,6 +481,8 @@ class VehicleLoop:
 
     def _link_task(self, now: int) -> None:
         link = self.link
+        if self._retune is not None:
+            self._adopt(now)
         if not link.connected:
             link.service(now)
             if link.connected:
@@ -472,10 +512,35 @@ class VehicleLoop:
                 self.sm.request_disarm()
             else:
                 self.sm.request_arm()
+        if link.param_acks != self._param_acks:     # the boot's own exchanges check theirs
+            self._param_acks = link.param_acks
+            ack = link.param_ack                    # (the newest, when several came in one poll)
+            if ack.status != P.ACK_OK and self._booted:
+                self.events.push(EV_PARAM_REFUSED, ack.id | ack.status << 8, now)
         if link.fault_events != self._fault_events:
             self._fault_events = link.fault_events
             f = link.last_fault
             self.events.push(EV_MCU_FAULT, f.fault | f.faults << 16 | f.state << 32, now)
+
+    def _adopt(self, now: int) -> None:
+        """Swap in what retune() built (the loop's thread, between control ticks)."""
+        cfg, det, ctl = self._retune
+        self._retune = None
+        old = self.controller
+        ctl.speed_m_s, ctl.curvature_1pm = old.speed_m_s, old.curvature_1pm
+        sent = 0
+        if self.link.connected:              # else the boot after the reconnect sends all of [drive]
+            before = dict(P.params_from_drive(self.cfg.drive))
+            for pid, value in P.params_from_drive(cfg.drive):
+                if before[pid] != value:
+                    self.link.param_set(pid, value)   # its PARAM_ACK is checked in _link_task
+                    sent += 1
+        self.detector, self.controller, self.cfg = det, ctl, cfg
+        self._manual_timeout_ns = int(cfg.gcs.manual_timeout_s * 1e9)
+        self.sm.configure(cfg.loop)
+        self.retunes += 1
+        self.retune_sent += sent
+        self.events.push(EV_RETUNE, sent, now)
 
     def _boot(self, now: int) -> None:
         """HELLO, version check, PARAM_SET of [drive]: blocking, only in BOOT (vehicle disarmed)."""
@@ -596,6 +661,12 @@ class VehicleLoop:
                      else "arm")
         elif code == EV_MISSION:
             self._log_mission(arg)
+        elif code == EV_RETUNE:
+            log.info("loop: new tuning adopted (%d [drive] values sent to the MCU)", arg)
+        elif code == EV_PARAM_REFUSED:
+            ack = self.link.param_ack
+            log.error("mcu: refused %s: %s (value stays %g)", P.param_name(arg & 0xFF),
+                      P.ACK_NAMES.get(arg >> 8, arg >> 8), ack.value)
         elif code == EV_GC:
             log.info("loop: garbage collected at a safe point (%d objects)", arg)
 

@@ -3,6 +3,7 @@
     BOOT ──HELLO ok, configured──▶ READY ──arm request──▶ ARMING ──MCU ARMED──▶ FOLLOWING / STOPPED
     FOLLOWING ──line gone──▶ LINE_LOST ──line_lost_timeout_s──▶ STOPPED
     LINE_LOST / STOPPED ──line seen reacquire_frames frames──▶ FOLLOWING
+    any armed state ──mode MANUAL──▶ MANUAL (ground-station stick) ──mode FOLLOW/HOLD──▶ FOLLOWING / STOPPED
     any armed state ──disarm request / MCU disarmed──▶ READY
     any state but BOOT ──camera lost / link lost / MCU fault / version mismatch──▶ FAULT (zero, DISARM)
     FAULT ──causes gone──▶ READY (link loss: ──▶ BOOT, the MCU may have rebooted)
@@ -17,9 +18,9 @@ from __future__ import annotations
 from firmware import protocol
 from firmware.config import LoopConfig
 
-BOOT, READY, ARMING, FOLLOWING, LINE_LOST, STOPPED, FAULT = range(7)
-STATE_NAMES = ("BOOT", "READY", "ARMING", "FOLLOWING", "LINE_LOST", "STOPPED", "FAULT")
-ARMED_STATES = (FOLLOWING, LINE_LOST, STOPPED)
+BOOT, READY, ARMING, FOLLOWING, LINE_LOST, STOPPED, FAULT, MANUAL = range(8)
+STATE_NAMES = ("BOOT", "READY", "ARMING", "FOLLOWING", "LINE_LOST", "STOPPED", "FAULT", "MANUAL")
+ARMED_STATES = (FOLLOWING, LINE_LOST, STOPPED, MANUAL)
 
 CAUSE_CAMERA = 1
 CAUSE_LINK = 2
@@ -34,16 +35,17 @@ ACT_CLEAR = 4
 
 MODE_FOLLOW = 0
 MODE_HOLD = 1
-MODES = {"follow": MODE_FOLLOW, "hold": MODE_HOLD}
+MODE_MANUAL = 2         # speed and curvature from the ground station's stick (the loop scales them)
+MODES = {"follow": MODE_FOLLOW, "hold": MODE_HOLD, "manual": MODE_MANUAL}
 
 # why a transition happened (packed into the event's arg)
 WHY_NONE, WHY_BOOTED, WHY_ARM_REQ, WHY_MCU_ARMED, WHY_ARM_TIMEOUT, WHY_LINE_LOST, WHY_LINE_SEEN, \
     WHY_LOST_TIMEOUT, WHY_DISARM_REQ, WHY_MCU_DISARMED, WHY_FAULT, WHY_FAULT_CLEAR, WHY_HOLD, \
-    WHY_RELINK, WHY_STATION, WHY_MISSION_FAULT = range(16)
+    WHY_RELINK, WHY_STATION, WHY_MISSION_FAULT, WHY_MANUAL, WHY_MANUAL_END = range(18)
 WHY_NAMES = ("", "booted", "arm requested", "MCU armed", "MCU did not arm", "line lost",
              "line seen", "line lost too long", "disarm requested", "MCU not armed", "fault",
              "faults cleared", "hold", "link back: boot again", "mission: at a station",
-             "mission fault")
+             "mission fault", "manual mode", "manual mode left")
 
 _ARM_TIMEOUT_NS = 1_000_000_000     # ARM sent, MCU not ARMED after this: back to READY
 _RETRY_NS = 1_000_000_000           # auto arm / auto clear retry period
@@ -71,13 +73,17 @@ class VehicleStateMachine:
         self._req_disarm = False
         self._req_clear = False
         self._req_mode = -1
-        self._reacquire = cfg.reacquire_frames
-        self._lost_timeout_ns = int(cfg.line_lost_timeout_s * 1e9)
-        self._lost_factor = cfg.line_lost_speed_factor
+        self.configure(cfg)
         self.on_transition = on_transition   # fn(old, new, why, causes, t_ns), allocation-free
         self.transitions = 0
         self.entered_ns = 0
         self.hold_why = WHY_HOLD             # why the next hold happens (the mission sets its own)
+
+    def configure(self, cfg: LoopConfig) -> None:
+        """Take the line-lost behaviour of `cfg` (at start, and when a ground station retunes it)."""
+        self._reacquire = cfg.reacquire_frames
+        self._lost_timeout_ns = int(cfg.line_lost_timeout_s * 1e9)
+        self._lost_factor = cfg.line_lost_speed_factor
 
     # ---- requests (any thread) ---------------------------------------------------------------
 
@@ -92,7 +98,7 @@ class VehicleStateMachine:
         self._req_clear = True
 
     def request_mode(self, mode: str) -> None:
-        """`follow` (drive when the line is seen) or `hold` (armed, zero speed)."""
+        """`follow` (drive when the line is seen), `hold` (armed, zero speed) or `manual`."""
         try:
             self._req_mode = MODES[mode]
         except KeyError:
@@ -172,7 +178,9 @@ class VehicleStateMachine:
                 act |= ACT_DISARM
                 self._go(READY, WHY_DISARM_REQ, now)
             elif mcu_state == protocol.STATE_ARMED:
-                if self.found_run >= self._reacquire and self.mode == MODE_FOLLOW:
+                if self.mode == MODE_MANUAL:
+                    self._go(MANUAL, WHY_MANUAL, now)
+                elif self.found_run >= self._reacquire and self.mode == MODE_FOLLOW:
                     self._go(FOLLOWING, WHY_MCU_ARMED, now)
                 else:
                     self._go(STOPPED, WHY_MCU_ARMED, now)
@@ -187,9 +195,15 @@ class VehicleStateMachine:
             elif mcu_state != protocol.STATE_ARMED:
                 self.next_auto_ns = now + _RETRY_NS
                 self._go(READY, WHY_MCU_DISARMED, now)
+            elif self.mode == MODE_MANUAL:
+                if state != MANUAL:
+                    self._go(MANUAL, WHY_MANUAL, now)
             elif self.mode == MODE_HOLD:
                 if state != STOPPED:
                     self._go(STOPPED, self.hold_why, now)
+            elif state == MANUAL:                # back to following: drive only once the line is seen
+                self._go(FOLLOWING if self.found_run >= self._reacquire else STOPPED,
+                         WHY_MANUAL_END, now)
             elif state == FOLLOWING:
                 if new_frame and not found:
                     self.lost_since_ns = now

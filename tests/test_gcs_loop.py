@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import gc
 import threading
+import time
 
 import pytest
 
+from firmware import protocol as P
+from firmware import vehicle_state as VS
 from firmware.config import load_config
 from firmware.gcs import GcsLink
 from firmware.gcs.loop_port import LoopPort
 from firmware.gcs.port import MODE_NUMBERS, STATE_NUMBERS
 from firmware.loop import VehicleLoop
 from tests.hil_sim.mcu_runner import HostMcu, build
-from tests.test_gcs_support import Gcs, mav
+from tests.test_gcs_support import Gcs, mav, wait_until
 from tests.test_loop_run import make_frames, write_config
 
 pytestmark = pytest.mark.timeout(120)
@@ -87,8 +90,28 @@ def test_ground_station_arms_holds_follows_and_disarms_the_real_loop(vehicle):
     assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
     assert hb_state(gcs, "FOLLOWING", True, 10) is not None, gcs.texts
 
-    gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["MANUAL"])   # the loop has none yet
-    assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_DENIED
+    # MANUAL: the stick drives; [gcs] manual_speed_m_s 0.5 and manual_curvature_1pm 2.0 at full stick
+    gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["MANUAL"])
+    assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+    assert hb_state(gcs, "MANUAL", True, 10) is not None, gcs.texts
+    assert loop.speed_mm_s == 0                       # no stick input yet: standing
+    seen = set()
+    for _ in range(40):                               # 2 s of stick at 20 Hz: 60 % ahead, 50 % right
+        gcs.m.mav.manual_control_send(1, 600, 500, 0, 0, 0)
+        seen.add((loop.speed_mm_s, loop.curv_per_km))
+        time.sleep(0.05)
+    assert (300, -1000) in seen, seen     # right turn: negative curvature (docs/protocol.md)
+    assert gcs.recv("NAMED_VALUE_FLOAT", lambda m: m.name == "SPEED" and abs(m.value - 0.3) < 1e-3, 5)
+    # the stick goes quiet: within manual_timeout_s (0.5 s) the loop commands zero, still armed
+    quiet = time.monotonic()
+    assert gcs.text(lambda t: "MANUAL_CONTROL timeout" in t, 5) is not None, gcs.texts
+    assert wait_until(lambda: loop.speed_mm_s == 0 and loop.curv_per_km == 0, timeout=2)
+    assert time.monotonic() - quiet < 1.5
+    assert loop.sm.state == VS.MANUAL
+
+    gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["FOLLOW_LINE"])
+    assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
+    assert hb_state(gcs, "FOLLOWING", True, 10) is not None, gcs.texts
 
     gcs.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     assert gcs.ack(mav.MAV_CMD_COMPONENT_ARM_DISARM).result == mav.MAV_RESULT_ACCEPTED
@@ -96,11 +119,28 @@ def test_ground_station_arms_holds_follows_and_disarms_the_real_loop(vehicle):
     assert gcs.recv("NAMED_VALUE_INT", lambda m: m.name == "MCU_STATE" and m.value == 0, 5) is not None
 
 
-def test_param_set_on_the_real_loop_is_saved_for_the_next_start(vehicle):
+def test_param_set_on_the_real_loop_is_live_and_survives_a_restart(vehicle):
     loop, link, gcs, overlay = vehicle
     assert gcs.connect() is not None
+    assert hb_state(gcs, "READY", False) is not None, gcs.texts
+    assert wait_until(lambda: abs(loop.controller.speed_m_s - 0.5) < 1e-9, timeout=5)  # the default
+    old = loop.controller
     gcs.m.mav.param_set_send(1, 1, b"LOOP_SPEED", 0.35, mav.MAV_PARAM_TYPE_REAL32)
     pv = gcs.param("LOOP_SPEED")
     assert pv is not None and abs(pv.param_value - 0.35) < 1e-6
-    assert link.port.pending_changes == {"loop.speed_m_s": 0.35}
+    assert link.port.applied_changes == {"loop.speed_m_s": 0.35}
+    # live: the running loop adopted a new controller with the new speed, no MCU value changed
+    assert wait_until(lambda: loop.retunes == 1, timeout=5)
+    assert loop.controller is not old and loop.cfg.loop.speed_m_s == 0.35
+    assert wait_until(lambda: abs(loop.controller.speed_m_s - 0.35) < 1e-9, timeout=5)
+    assert loop.retune_sent == 0
+    # a [drive] value goes on to the MCU as a PARAM_SET, which it accepts
+    gcs.m.mav.param_set_send(1, 1, b"DRV_ACCEL", 2.5, mav.MAV_PARAM_TYPE_REAL32)
+    assert gcs.param("DRV_ACCEL") is not None
+    assert wait_until(lambda: loop.retunes == 2 and loop.retune_sent == 1, timeout=5)
+    assert wait_until(lambda: loop.link.param_ack.id == P.P_ACCEL, timeout=5)
+    assert loop.link.param_ack.status == P.ACK_OK and loop.link.param_ack.value == 2500.0
+    # saved: a restart with the same files starts with both values
     assert "speed_m_s = 0.35" in overlay.read_text()
+    again = load_config(*loop.cfg.sources[1:])
+    assert again.loop.speed_m_s == 0.35 and again.drive.accel_m_s2 == 2.5

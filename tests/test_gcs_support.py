@@ -96,8 +96,10 @@ def gcs_config(tmp_path: Path, **gcs: Any) -> tuple[Config, Path]:
 class Gcs:
     """A ground station on loopback UDP: pymavlink, optionally signing with `key`."""
 
-    def __init__(self, link: GcsLink, key: bytes | None = None, sysid: int = GCS_SYSID) -> None:
-        host, port = link.local_address
+    def __init__(self, link: GcsLink | int, key: bytes | None = None, sysid: int = GCS_SYSID) -> None:
+        """`link`: a GcsLink in this process, or the UDP port of a vehicle program listening on
+        127.0.0.1 (`udpin:127.0.0.1:PORT`)."""
+        port = link if isinstance(link, int) else link.local_address[1]
         self.m = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid,
                                             source_component=GCS_COMPID)
         if key is not None:

@@ -253,3 +253,54 @@ def test_ready_disarms_an_mcu_armed_behind_its_back_once_telemetry_had_time():
     n = sum(1 for a in acts if a & VS.ACT_DISARM)
     assert 1 <= n <= 3                                 # re-sent every 0.5 s, not every tick
     assert sm.state == VS.READY
+
+
+def test_manual_mode_from_any_armed_state_and_back_to_following_only_with_the_line():
+    sm, seen, w = armed_world()
+    sm.request_mode("manual")
+    w.tick()
+    assert sm.state == VS.MANUAL and sm.speed_factor == 0.0   # the loop scales the stick itself
+    w.found = False
+    w.tick(100)                                       # no line: MANUAL is not line following
+    assert sm.state == VS.MANUAL
+    sm.request_mode("follow")
+    w.tick()
+    assert sm.state == VS.STOPPED                     # line not seen: standing, not driving blind
+    w.found = True
+    w.tick(3)
+    assert sm.state == VS.FOLLOWING
+    sm.request_mode("manual")
+    w.tick()
+    sm.request_mode("hold")
+    w.tick()
+    assert sm.state == VS.STOPPED
+    assert ("FOLLOWING", "MANUAL", "manual mode") in seen
+    assert ("MANUAL", "STOPPED", "manual mode left") in seen
+
+
+def test_manual_mode_set_before_arming_arms_into_manual_and_a_fault_ends_it():
+    sm, seen = machine()
+    w = World(sm)
+    w.tick()
+    sm.request_mode("manual")
+    sm.request_arm()
+    w.tick(2)
+    assert sm.state == VS.MANUAL
+    w.camera_ok = False
+    assert w.tick() & VS.ACT_DISARM
+    assert sm.state == VS.FAULT
+
+
+def test_configure_changes_the_line_lost_behaviour_live():
+    sm, seen, w = armed_world()
+    cfg = replace(load_config(), "loop", line_lost_timeout_s=0.05, line_lost_speed_factor=0.25,
+                  reacquire_frames=1)
+    sm.configure(cfg.loop)
+    w.found = False
+    w.tick()
+    assert sm.state == VS.LINE_LOST and sm.speed_factor == 0.25
+    w.tick(6)
+    assert sm.state == VS.STOPPED
+    w.found = True
+    w.tick()
+    assert sm.state == VS.FOLLOWING

@@ -18,7 +18,8 @@ from .port import VehicleSnapshot
 
 log = logging.getLogger("firmware.gcs")
 
-LOOP_MODES = {"FOLLOW_LINE": "follow", "HOLD": "hold"}   # MANUAL: the loop has no manual mode yet
+LOOP_MODES = {"FOLLOW_LINE": "follow", "HOLD": "hold", "MANUAL": "manual"}
+MODE_NAMES = {VS.MODE_FOLLOW: "FOLLOW_LINE", VS.MODE_HOLD: "HOLD", VS.MODE_MANUAL: "MANUAL"}
 RATIO_MIN_FRAMES = 10                                     # line-found ratio over at least this many
 
 
@@ -29,9 +30,7 @@ class LoopPort:
         self.loop = loop
         self._f0 = self._g0 = 0
         self._ratio = 0.0
-        self.manual = (0.0, 0.0, 0)                 # last MANUAL_CONTROL, for a future manual mode
-        self.pending_cfg: Config | None = None      # validated tuning the loop has not adopted yet
-        self.pending_changes: dict[str, Any] = {}
+        self.applied_changes: dict[str, Any] = {}   # every tuning change handed to the loop
 
     def snapshot(self) -> VehicleSnapshot:
         lp = self.loop
@@ -47,7 +46,7 @@ class LoopPort:
         ctl = lp.controller
         return VehicleSnapshot(
             state=VS.STATE_NAMES[sm.state], armed=sm.state in VS.ARMED_STATES,
-            mode="HOLD" if sm.mode == VS.MODE_HOLD else "FOLLOW_LINE",
+            mode=MODE_NAMES[sm.mode],
             battery_mv=tel.battery_mv if tel is not None else 0,
             line_angle_deg=float(getattr(ctl, "angle_deg", 0.0)),
             steering_deg=float(getattr(ctl, "steering_deg", 0.0)),
@@ -93,15 +92,14 @@ class LoopPort:
         return True, ""
 
     def manual_input(self, speed: float, steer: float, t_ns: int) -> None:
-        self.manual = (speed, steer, t_ns)
+        self.loop.set_manual(speed, steer, t_ns)
 
     def apply_params(self, changes: Mapping[str, Any], cfg: Config) -> None:
-        # The loop builds its controller from the config at start and has no reconfigure hook
-        # yet; the validated config waits here (and is already saved for the next start).
-        self.pending_cfg = cfg
-        self.pending_changes.update(changes)
-        log.warning("gcs: %s saved; the running loop takes it at the next start",
-                    ", ".join(f"{k} = {v}" for k, v in changes.items()))
+        # already validated and saved for the next start; live from the loop's next link task
+        self.loop.retune(cfg)
+        self.applied_changes.update(changes)
+        log.info("gcs: %s: live, and saved for the next start",
+                 ", ".join(f"{k} = {v}" for k, v in changes.items()))
 
     def gcs_failsafe(self, action: str) -> None:
         if action == "stop":

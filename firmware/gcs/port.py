@@ -21,7 +21,7 @@ class VehicleSnapshot:
     battery_mv: int = 0            # from MCU telemetry; 0 = unknown
     line_angle_deg: float = 0.0    # angle of the line centroid (positive = right)
     steering_deg: float = 0.0      # steering command after the transform range
-    curvature: float = 0.0         # curvature setpoint sent to the MCU, 1/m (positive = right)
+    curvature: float = 0.0         # curvature setpoint sent to the MCU, 1/m (positive = left)
     speed_m_s: float = 0.0         # speed setpoint sent to the MCU
     line_found_ratio: float = 0.0  # share of recent frames with the line found, 0..1
     loop_jitter_us: float = 0.0    # recent tick jitter (e.g. p99 over the last second), µs

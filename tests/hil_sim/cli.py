@@ -46,6 +46,9 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--faults", default="", help="fault spec, e.g. link_cut@5.0,corrupt=1e-3,freeze@3.0+1.0")
     p.add_argument("--gcs", default=None, help="MAVLink ground-station URL for the vehicle program")
+    p.add_argument("--wait-arm", action="store_true",
+                   help="with --gcs: stay disarmed until a ground station arms the vehicle; the run "
+                        "then ends only on completion, leaving the course, the time limit or Ctrl-C")
     p.add_argument("--report", default=None, help="report JSON path")
     p.add_argument("--plot", default=None, help="plot PNG path")
     p.add_argument("--vehicle", choices=("auto", "process", "inproc", "direct"), default="auto",
@@ -155,8 +158,10 @@ def pick_vehicle(vehicle: str, controller: str) -> str:
 
 def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = "auto", mcu: str = "host",
              clock: str = "lockstep", link: str = "uart", gcs: str | None = None, seed: int = 1,
-             progress=None, workdir: Path | None = None) -> tuple[dict, object]:
+             progress=None, workdir: Path | None = None, wait_arm: bool = False) -> tuple[dict, object]:
     """One run by whichever path `vehicle` names; returns (report, world)."""
+    if wait_arm and not gcs:
+        raise UsageError("--wait-arm: needs --gcs URL (a ground station must arm the vehicle)")
     if controller not in CONTROLLERS:
         raise UsageError(f"--controller: unknown controller {controller!r} (have {', '.join(CONTROLLERS)})")
     if not 0.05 <= speed <= cfg.drive.max_speed_m_s:
@@ -165,6 +170,9 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
     cfg = replace(cfg, "loop", speed_m_s=speed)
     cfg = course_config(cfg, course)
     mode = pick_vehicle("inproc" if mcu == "qemu" and vehicle == "auto" else vehicle, controller)
+    if gcs and mode != "process":
+        raise UsageError(f"--gcs: the ground-station link is part of the vehicle program, which this "
+                         f"run does not start (vehicle {mode}; use --vehicle process, --mcu host)")
     t0 = time.monotonic()
     if mode == "direct":
         rep, world = run_direct(course, cfg, controller, faults, seed=seed, progress=progress)
@@ -180,7 +188,8 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
             raise UsageError(f"--mcu {mcu}: a real board on a serial port is not wired into the "
                              "simulator yet (have host, qemu)")
         rep, world = run_hil(course, cfg, controller, faults, mode=mode, gcs=gcs, seed=seed,
-                             progress=progress, workdir=workdir, link=link, clock=clock)
+                             progress=progress, workdir=workdir, link=link, clock=clock,
+                             wait_arm=wait_arm)
     rep["wall_s"] = round(time.monotonic() - t0, 3)
     return rep, world
 
@@ -396,7 +405,7 @@ class LoopProcess:
     virtual time go through the sim bridge, its setpoints through the link proxy to the MCU."""
 
     def __init__(self, cfg, controller: str, port: Path, workdir: Path, world, gcs: str | None,
-                 link: str = "uart", realtime: bool = False) -> None:
+                 link: str = "uart", realtime: bool = False, wait_arm: bool = False) -> None:
         import os
         import subprocess
         from firmware.hal.sim_shm import SimBridge
@@ -411,7 +420,8 @@ class LoopProcess:
             "link": link_keys(link, port),
             "vision": {"track": cfg.vision.track, "detect": list(cfg.vision.detect)},
         }
-        tables["loop"].update({"auto_arm": True, "controller": controller, "speed_m_s": cfg.loop.speed_m_s})
+        tables["loop"].update({"auto_arm": not wait_arm, "controller": controller,
+                               "speed_m_s": cfg.loop.speed_m_s})
         if gcs:
             tables["gcs"] = {"enabled": True, "url": gcs}
         self.overlay = workdir / "vehicle_overlay.toml"
@@ -564,7 +574,7 @@ def link_keys(link: str, port) -> dict:
 
 def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = None, seed: int = 1,
             progress=None, workdir: Path | None = None, link: str = "uart",
-            clock: str = "lockstep") -> tuple[dict, object]:
+            clock: str = "lockstep", wait_arm: bool = False) -> tuple[dict, object]:
     """Drive the course with the real MCU host build; `mode` = process | inproc.
 
     lockstep: the world owns time (above). realtime: the MCU runs its own 1 kHz clock, the vehicle
@@ -586,6 +596,7 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
         tmp = tempfile.TemporaryDirectory(prefix="ains-hil-")
         workdir = Path(tmp.name)
     world = World(course, cfg, faults, seed=seed, camera=controller != "ir")
+    world.interactive = wait_arm
     realtime = clock == "realtime"
     mcu = HostMcu(workdir, clock=clock, drive=cfg.drive.type, can=link == "can")
     proxy = computer = None
@@ -595,7 +606,7 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
                           delay_us=PROCESSING_US if mode == "process" and not realtime else 0)
         if mode == "process":
             computer = LoopProcess(cfg, controller, proxy.path, workdir, world, gcs, link=link,
-                                   realtime=realtime)
+                                   realtime=realtime, wait_arm=wait_arm)
         else:
             computer = InprocComputer(cfg, controller, proxy.path, world, link=link)
         battery = world.vehicle.plant.battery_mv
@@ -675,7 +686,7 @@ def cmd_run(argv: list[str]) -> int:
     try:
         rep, world = run_once(course, cfg, args.controller, args.speed, faults, vehicle=args.vehicle,
                               mcu=args.mcu, clock=args.clock, link=args.link, gcs=args.gcs, seed=args.seed,
-                              progress=prog)
+                              progress=prog, wait_arm=args.wait_arm)
     except UsageError as exc:
         prog.done()
         print(f"hil_sim run: {exc}", file=sys.stderr)

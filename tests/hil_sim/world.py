@@ -56,6 +56,10 @@ class World:
         self._steps = 0
         self._rest_since_us: int | None = None
         self.armed_us = 0               # the HIL run moves this on while the vehicle computer boots
+        # --wait-arm: a ground station drives; standing still (disarmed, HOLD) does not end the run,
+        # and the time limit counts from the first arming
+        self.interactive = False
+        self.abort = False              # set from another thread (a test, a UI): the run ends now
         self.first_fault_s = faults.first_time_s()
         self.rest_after_fault_s: float | None = None
 
@@ -112,10 +116,14 @@ class World:
     def finished(self) -> str | None:
         """Why the run is over (completed, off_course, stopped, never_started, timeout), or None."""
         r = self.recorder
+        if self.abort:
+            return "aborted"
         if r.completed:
             return "completed"
         if r.off_course:
             return "off_course"
+        if self.interactive:
+            return "timeout" if (self.t_us - self.armed_us) * 1e-6 >= self.max_time_s else None
         if r.moving_since is not None and self._rest_since_us is not None \
                 and (self.t_us - self._rest_since_us) * 1e-6 >= STALL_S:
             return "stopped"
