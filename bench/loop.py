@@ -79,8 +79,11 @@ def measure() -> dict[str, float | int | str]:
                                loop={"rate_hz": 500.0, "status_period_s": 1.0})
             a = _run(["--config", str(cfg), "--max-ticks", str(1000 + 2000 + 5000),
                       "--alloc-check", "1000", "--quiet"], timeout=240)["alloc"]
-            out["loop_alloc_bytes_per_tick"] = round((a["net_bytes"] - a["pool_bytes"])
-                                                     / a["ticks"], 3)
+            # growth over the second half of the measured ticks (firmware/loop.py alloc_check)
+            out["loop_alloc_bytes_per_tick"] = round(a["bytes_per_tick"], 3)
+            out["loop_alloc_growth_bytes"] = a["growth_bytes"]
+            out["loop_alloc_growth_ticks"] = a["growth_ticks"]
+            out["loop_alloc_net_bytes"] = a["net_bytes"] - a["pool_bytes"]
             out["loop_alloc_decoder_pool_bytes"] = a["pool_bytes"]
             out["loop_alloc_peak_bytes"] = a["peak_bytes"]
             out["loop_gc_collections_steady"] = a["gc_collections"]

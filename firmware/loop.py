@@ -879,15 +879,19 @@ def main(argv: list[str] | None = None, command: str = "run") -> int:
 def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
     """Run `warmup` ticks, then `max_ticks - warmup` under tracemalloc; what stayed allocated.
 
-    Values the tick keeps (ints in records: timestamps, counters) are replaced every tick; those
-    made before tracing began are untraced, so the first traced ticks look like growth. A traced
-    warm-up of up to 2000 ticks runs first; the figures are the change of live memory (snapshot
-    difference, tracemalloc's own objects excluded) over the measured ticks. `pool_bytes` is the
-    part that went into the link decoder's lazily grown Frame pool (bounded by Decoder.POOL, grows
-    when a poll meets a bigger burst than ever before, e.g. after a stall).
+    Values the tick keeps (ints and floats in records: timestamps, counters, centroids) are replaced
+    every tick; those made before tracing began are untraced, so the first traced ticks look like
+    growth. A traced warm-up of up to 2000 ticks runs first. `net_bytes` is the change of live
+    memory (snapshot difference, tracemalloc's own objects excluded) over the measured ticks;
+    `growth_bytes` the change over their second half only, where the values held at either
+    snapshot are the same kinds at the same lines: per-tick allocation shows there, phase noise
+    (which value object happens to be alive) mostly cancels. `pool_bytes` is the part that went
+    into the link decoder's lazily grown Frame pool (bounded by Decoder.POOL, grows when a poll
+    meets a bigger burst than ever before, e.g. after a stall).
     """
     loop.run(warmup)
-    measured = max(max_ticks - warmup, 1)
+    measured = max(max_ticks - warmup, 2)
+    half = measured // 2
     gc_before = loop.gc_collections
     frame_bytes = loop.frame.nbytes
     fnmatch.fnmatch(tracemalloc.__file__, tracemalloc.__file__)   # compile the filter's regex
@@ -895,25 +899,34 @@ def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
     ignore = [tracemalloc.Filter(False, tracemalloc.__file__)]
     tracemalloc.take_snapshot().filter_traces(ignore)            # warms isinstance caches: not ours
     loop.run(min(2000, measured))
+    events0 = loop.events.head
+    ticks0 = loop.scheduler.ticks
     snap0 = tracemalloc.take_snapshot().filter_traces(ignore)
     base, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
-    events0 = loop.events.head
-    ran = loop.run(measured)
-    events = loop.events.head - events0
-    _, peak = tracemalloc.get_traced_memory()
+    loop.run(half)
+    snap_mid = tracemalloc.take_snapshot().filter_traces(ignore)
+    ticks_mid = loop.scheduler.ticks
+    loop.run(measured - half)
     snap1 = tracemalloc.take_snapshot().filter_traces(ignore)
+    _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
+    ran = loop.scheduler.ticks - ticks0
+    second = loop.scheduler.ticks - ticks_mid
+    events = loop.events.head - events0
     diff = snap1.compare_to(snap0, "lineno")
     net = sum(st.size_diff for st in diff)
     pool = sum(st.size_diff for st in diff if _in_decoder_pool(st.traceback))
+    diff2 = snap1.compare_to(snap_mid, "lineno")
+    growth = sum(st.size_diff for st in diff2 if not _in_decoder_pool(st.traceback))
     top = ["%+d B %+d blocks at %s:%d" % (st.size_diff, st.count_diff,
                                           st.traceback[-1].filename.rsplit("/", 2)[-1],
                                           st.traceback[-1].lineno)
            for st in diff[:6] if st.size_diff]
     return {"ticks": ran, "warm": loop.warm, "state": VS.STATE_NAMES[loop.sm.state],
             "net_bytes": net, "pool_bytes": pool, "peak_bytes": peak - base,
-            "frame_bytes": frame_bytes, "bytes_per_tick": net / ran if ran else 0.0,
+            "growth_bytes": growth, "growth_ticks": second,
+            "frame_bytes": frame_bytes, "bytes_per_tick": growth / second if second else 0.0,
             "gc_collections": loop.gc_collections - gc_before, "gc_enabled": gc.isenabled(),
             "frames": loop.frames, "events": events, "top": top}
 

@@ -39,5 +39,6 @@ def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path):
     # >= 280,000 B: the bound sits far below that.
     net = rep["net_bytes"] - rep["pool_bytes"]
     assert net <= (2048 if rep["events"] == 0 else 8192), rep
+    assert abs(rep["growth_bytes"]) <= 1024, rep        # second half: no growth beyond phase noise
     assert rep["peak_bytes"] - rep["pool_bytes"] < rep["frame_bytes"] // 4, rep   # no frame copy
     assert rep["gc_collections"] == 0 and rep["gc_enabled"] is False, rep
