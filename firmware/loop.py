@@ -80,7 +80,6 @@ _CAMERA_RETRY_MIN_NS = 100_000_000
 _CAMERA_RETRY_MAX_NS = 2_000_000_000
 _BOOT_RETRY_NS = 1_000_000_000
 _GC_SAFE_POINT_COUNT = 5000     # gen-0 container balance that makes the status task collect
-_I16 = 32767
 
 
 class FatalError(Exception):
@@ -143,11 +142,6 @@ class GpioButton:
         if self.fd >= 0:
             os.close(self.fd)
             self.fd = -1
-
-
-def _i16(x: float) -> int:
-    v = int(x)
-    return _I16 if v > _I16 else (-_I16 if v < -_I16 else v)
 
 
 class VehicleLoop:
@@ -404,17 +398,16 @@ class VehicleLoop:
             speed, steer, t_ns = self.manual
             if _mono() - t_ns > self._manual_timeout_ns:
                 speed = steer = 0.0             # the stick went quiet: stop (the GCS link says so too)
-            g = self.cfg.gcs
-            self.speed_mm_s = _i16(speed * g.manual_speed_m_s * 1000.0)
-            self.curv_per_km = _i16(-steer * g.manual_curvature_1pm * 1000.0)   # right = negative κ
+            g = self.cfg.gcs                     # stick right = a right turn = negative κ
+            self.speed_mm_s, self.curv_per_km = P.setpoint_units(speed * g.manual_speed_m_s,
+                                                                 -steer * g.manual_curvature_1pm)
         elif sm.speed_factor > 0.0:
             if not sm.hold_curvature:
                 self._held_curv = ctl.curvature_1pm
             v = ctl.speed_m_s * sm.speed_factor
             if m is not None and m.speed_cap_m_s < v:
                 v = m.speed_cap_m_s              # braking to a marker, or stopped by the mission
-            self.speed_mm_s = _i16(v * 1000.0)
-            self.curv_per_km = _i16(self._held_curv * 1000.0)
+            self.speed_mm_s, self.curv_per_km = P.setpoint_units(v, self._held_curv)
         else:
             self.speed_mm_s = 0
             self.curv_per_km = 0

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from firmware.config import ConfigError, load_config, replace
 from firmware.hal.sim_shm import SimBridgeError
+from firmware.protocol import setpoint_units
 from tests.hil_sim.course import CourseError, load_course
 from tests.hil_sim.direct import CONTROLLERS, course_config, run_direct
 from tests.hil_sim.faults import FaultSpecError, parse_faults
@@ -367,8 +368,7 @@ class InprocComputer:
         elif self.phase == "run":
             sp = self.computer.step(world)
             if sp is not None:
-                link.send_setpoint(max(-32768, min(32767, int(round(sp[0] * 1000)))),
-                                   max(-32768, min(32767, int(round(sp[1] * 1000)))))
+                link.send_setpoint(*setpoint_units(*sp))
         return link.counters.tx_bytes
 
     def stats(self) -> dict:

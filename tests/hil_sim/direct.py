@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware.config import Config, replace
+from firmware.protocol import setpoint_units
 from tests.hil_sim.course import Course
 from tests.hil_sim.faults import Faults
 from tests.hil_sim.world import STEP_US, World
@@ -62,8 +63,7 @@ class McuModel:
         """A fresh, valid SETPOINT arrived (quantised as on the wire: mm/s and 1/km, int16)."""
         if self.state != ARMED:
             return
-        sp = max(-32768, min(32767, int(round(speed_m_s * 1000.0))))
-        k = max(-32768, min(32767, int(round(curvature_1pm * 1000.0))))
+        sp, k = setpoint_units(speed_m_s, curvature_1pm)
         self.target_v = max(-self.d.max_speed_m_s * 1000.0, min(self.d.max_speed_m_s * 1000.0, float(sp)))
         self.target_k = k * 1e-6
         self.last_feed_ms = self.now_ms
