@@ -2,7 +2,7 @@
 
 - sim_speedup: virtual seconds per wall second of the full HIL run (vehicle program in its own
   process, MCU host build in lockstep) of ains at 2.0 m/s on the default 100 m course; also that
-  run's RMS error and mean speed (ains_hil_*).
+  run's RMS error, mean speed, line-lost events and time sliding (ains_hil_*).
 - <controller>_rms_cte_mm_1ms / _max_cte_mm_1ms / _completed_1ms / _distance_m_1ms (and _2ms):
   direct mode (tests/hil_sim/direct.py, the Python MCU model), default course, 1.0 (2.0) m/s.
   Errors are over the distance covered: a run that left the course has completed = 0.
@@ -39,6 +39,8 @@ def measure() -> dict[str, float | int | str]:
     out["ains_hil_max_cte_mm"] = round(hil["max_cte_m"] * 1000, 3)
     out["ains_hil_mean_speed_m_s"] = round(hil["mean_speed_m_s"], 3)
     out["ains_hil_top_speed_m_s"] = round(hil["top_speed_m_s"], 3)
+    out["ains_hil_line_lost_events"] = hil["line_lost_events"]
+    out["ains_hil_slide_s"] = hil["slide_s"]
     for suffix, speed in (("1ms", 1.0), ("2ms", 2.0)):
         for name in CONTROLLERS:
             _figures(out, name, suffix, _run(course, cfg, name, speed, "direct"))
