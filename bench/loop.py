@@ -77,7 +77,7 @@ def measure() -> dict[str, float | int | str]:
                                camera={"replay_fps": 500.0},
                                link={"baud": 1000000, "link_timeout_ms": 2000},
                                loop={"rate_hz": 500.0, "status_period_s": 1.0})
-            a = _run(["--config", str(cfg), "--max-ticks", str(1000 + 2000 + 5000),
+            a = _run(["--config", str(cfg), "--max-ticks", str(1000 + 2000 + 10000),
                       "--alloc-check", "1000", "--quiet"], timeout=240)["alloc"]
             # growth over the second half of the measured ticks (firmware/loop.py alloc_check)
             out["loop_alloc_bytes_per_tick"] = round(a["bytes_per_tick"], 3)

@@ -4,10 +4,11 @@ the full HIL run, and the accept/reject rates of an HSV range fitted by tools/ca
 Stops: the delivery course (two forks, three stations) with missions/delivery.toml, the vehicle
 program as its own process and the MCU host build in lockstep, seeds 1–3 at 0.5 and 1.0 m/s: nine
 stops per speed, error = reference point past the marker along the route (signed; mean and max of
-the absolute values). Calibration: tools/calibrate.py on three frames of yellow tape on a grey
-textured floor (tests/test_calibrate.py scenes), a region inside the tape, k = 3; its own report
-(sample accepted, rest rejected), then the fitted range applied to the tape and the floor under
-other lighting: 20 % dimmer with a ±20 % gradient.
+the absolute values; `mission_stops_*` counts stops matched to a marker within 0.5 m,
+`mission_stations_reached_*` those within the ±5 cm tolerance). Calibration: tools/calibrate.py
+on three frames of yellow tape on a grey textured floor (tests/test_calibrate.py scenes), a region
+inside the tape, k = 3; its own report (sample accepted, rest rejected), then the fitted range
+applied to the tape and the floor under other lighting: 20 % dimmer with a ±20 % gradient.
 """
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ def _stops(tmp: Path) -> dict:
     out: dict = {}
     for speed in (0.5, 1.0):
         tag = f"{speed:g}".replace(".", "")            # 05, 1
-        errs, missed = [], 0
+        errs, missed, reached, expected = [], 0, 0, 0
         for seed in SEEDS:
             work = tmp / f"m{tag}-{seed}"
             work.mkdir()
@@ -49,11 +50,15 @@ def _stops(tmp: Path) -> dict:
                               parse_faults(""), vehicle="process", seed=seed, workdir=work)
             got = [e for e in rep["stop_errors_m"] if e is not None]
             missed += rep["stations_expected"] - len(got)
+            reached += rep["stations_reached"]           # stopped within the ±5 cm tolerance
+            expected += rep["stations_expected"]
             errs += [abs(e) * 1000 for e in got]
         out[f"mission_stop_error_mm_mean_{tag}ms"] = round(statistics.mean(errs), 2) if errs else None
         out[f"mission_stop_error_mm_max_{tag}ms"] = round(max(errs), 2) if errs else None
         out[f"mission_stops_{tag}ms"] = len(errs)
         out[f"mission_stops_missed_{tag}ms"] = missed
+        out[f"mission_stations_reached_{tag}ms"] = reached
+        out[f"mission_stations_expected_{tag}ms"] = expected
     return out
 
 

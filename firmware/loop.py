@@ -24,6 +24,7 @@ import signal
 import sys
 import time
 import tracemalloc
+from collections import deque
 
 import numpy as np
 
@@ -199,7 +200,8 @@ class VehicleLoop:
         # MANUAL mode: the ground station's stick (speed, steer in −1..1, monotonic ns received),
         # one tuple stored by the GCS thread, read whole by the tick
         self.manual = (0.0, 0.0, 0)
-        self._retune = None                     # (cfg, detector, controller) from retune()
+        self._retune = deque(maxlen=1)          # (cfg, detector, controller) from retune(): the
+        #                                         newest wins; append/popleft are atomic
         self.retunes = 0
         self.retune_sent = 0                    # [drive] values sent to the MCU by retunes
         self._param_acks = 0
@@ -343,7 +345,7 @@ class VehicleLoop:
         for _ in range(3):
             ctl.update(det.detect(blank), blank, 0)
         ctl.reset()
-        self._retune = (cfg, det, ctl)
+        self._retune.append((cfg, det, ctl))
 
     def request_stop(self) -> None:
         """End the run (signal handlers call this): zero speed and DISARM follow in shutdown()."""
@@ -367,8 +369,9 @@ class VehicleLoop:
                 ts = 0
             if ts:
                 det = self.detector.detect(self.frame)
-                if self.mission is not None:     # forks, markers: which line the law follows
-                    self.mission.on_frame(det, self.frame, ts, now)
+                m = self.mission
+                if m is not None and self.sm.mode != VS.MODE_MANUAL:   # paused while hand-driven
+                    m.on_frame(det, self.frame, ts, now)     # forks, markers: which line to follow
                 self.controller.update(det, self.frame, ts)
                 self.last_frame_ns = now
                 new = True
@@ -385,7 +388,7 @@ class VehicleLoop:
         sm = self.sm
         tel = self.link.telemetry
         m = self.mission
-        if m is not None:
+        if m is not None and sm.mode != VS.MODE_MANUAL:    # a hand-driven vehicle pauses it
             m.tick(now, (tel.wheel_left_mm_s + tel.wheel_right_mm_s) * 0.0005)
             if m.hold != self._mission_hold:     # a station's dwell or a mission fault: hold
                 self._mission_hold = m.hold
@@ -474,7 +477,7 @@ class VehicleLoop:
 
     def _link_task(self, now: int) -> None:
         link = self.link
-        if self._retune is not None:
+        if self._retune:
             self._adopt(now)
         if not link.connected:
             link.service(now)
@@ -517,8 +520,7 @@ class VehicleLoop:
 
     def _adopt(self, now: int) -> None:
         """Swap in what retune() built (the loop's thread, between control ticks)."""
-        cfg, det, ctl = self._retune
-        self._retune = None
+        cfg, det, ctl = self._retune.popleft()
         old = self.controller
         ctl.speed_m_s, ctl.curvature_1pm = old.speed_m_s, old.curvature_1pm
         sent = 0
@@ -870,12 +872,13 @@ def main(argv: list[str] | None = None, command: str = "run") -> int:
 
 
 def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
-    """Run `warmup` ticks, then `max_ticks - warmup` under tracemalloc; what stayed allocated.
+    """Run `warmup` ticks, then the rest of `max_ticks` under tracemalloc; what stayed allocated.
 
     Values the tick keeps (ints and floats in records: timestamps, counters, centroids) are replaced
     every tick; those made before tracing began are untraced, so the first traced ticks look like
-    growth. A traced warm-up of up to 2000 ticks runs first. `net_bytes` is the change of live
-    memory (snapshot difference, tracemalloc's own objects excluded) over the measured ticks;
+    growth. A traced warm-up of up to 2000 ticks (a third of the rest at most) runs first.
+    `net_bytes` is the change of live memory (snapshot difference, tracemalloc's own objects
+    excluded) over the measured ticks;
     `growth_bytes` the change over their second half only, where the values held at either
     snapshot are the same kinds at the same lines: per-tick allocation shows there, phase noise
     (which value object happens to be alive) mostly cancels. `pool_bytes` is the part that went
@@ -883,7 +886,9 @@ def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
     meets a bigger burst than ever before, e.g. after a stall).
     """
     loop.run(warmup)
-    measured = max(max_ticks - warmup, 2)
+    rest = max(max_ticks - warmup, 3)
+    traced_warmup = min(2000, rest // 3)
+    measured = rest - traced_warmup                  # so the whole run is max_ticks
     half = measured // 2
     gc_before = loop.gc_collections
     frame_bytes = loop.frame.nbytes
@@ -891,18 +896,21 @@ def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
     tracemalloc.start(4)                                         # before tracing: not ours
     ignore = [tracemalloc.Filter(False, tracemalloc.__file__)]
     tracemalloc.take_snapshot().filter_traces(ignore)            # warms isinstance caches: not ours
-    loop.run(min(2000, measured))
+    loop.run(traced_warmup)
     events0 = loop.events.head
     ticks0 = loop.scheduler.ticks
     snap0 = tracemalloc.take_snapshot().filter_traces(ignore)
     base, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
     loop.run(half)
+    _, peak1 = tracemalloc.get_traced_memory()         # before a snapshot adds its own memory
     snap_mid = tracemalloc.take_snapshot().filter_traces(ignore)
     ticks_mid = loop.scheduler.ticks
+    base_mid, _ = tracemalloc.get_traced_memory()
+    tracemalloc.reset_peak()
     loop.run(measured - half)
+    _, peak2 = tracemalloc.get_traced_memory()
     snap1 = tracemalloc.take_snapshot().filter_traces(ignore)
-    _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     ran = loop.scheduler.ticks - ticks0
     second = loop.scheduler.ticks - ticks_mid
@@ -917,7 +925,7 @@ def alloc_check(loop: VehicleLoop, warmup: int, max_ticks: int) -> dict:
                                           st.traceback[-1].lineno)
            for st in diff[:6] if st.size_diff]
     return {"ticks": ran, "warm": loop.warm, "state": VS.STATE_NAMES[loop.sm.state],
-            "net_bytes": net, "pool_bytes": pool, "peak_bytes": peak - base,
+            "net_bytes": net, "pool_bytes": pool, "peak_bytes": max(peak1 - base, peak2 - base_mid),
             "growth_bytes": growth, "growth_ticks": second,
             "frame_bytes": frame_bytes, "bytes_per_tick": growth / second if second else 0.0,
             "gc_collections": loop.gc_collections - gc_before, "gc_enabled": gc.isenabled(),

@@ -4,6 +4,7 @@
     FOLLOWING ──line gone──▶ LINE_LOST ──line_lost_timeout_s──▶ STOPPED
     LINE_LOST / STOPPED ──line seen reacquire_frames frames──▶ FOLLOWING
     any armed state ──mode MANUAL──▶ MANUAL (ground-station stick) ──mode FOLLOW/HOLD──▶ FOLLOWING / STOPPED
+    (leaving the armed states for READY or FAULT turns MANUAL mode into HOLD)
     any armed state ──disarm request / MCU disarmed──▶ READY
     any state but BOOT ──camera lost / link lost / MCU fault / version mismatch──▶ FAULT (zero, DISARM)
     FAULT ──causes gone──▶ READY (link loss: ──▶ BOOT, the MCU may have rebooted)
@@ -109,6 +110,9 @@ class VehicleStateMachine:
     def _go(self, new: int, why: int, now: int) -> None:
         old = self.state
         self.state = new
+        if new <= READY or new == FAULT:
+            if self.mode == MODE_MANUAL:         # disarmed or faulted: the next arm must not
+                self.mode = MODE_HOLD            # drive by hand without a new MANUAL request
         self.transitions += 1
         self.entered_ns = now
         if self.on_transition is not None:

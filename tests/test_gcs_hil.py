@@ -122,6 +122,9 @@ def test_a_ground_station_arms_holds_retunes_drives_and_finishes_the_simulated_v
         run.join(240)
     finally:
         gcs.close()
+        if run.is_alive() and run.world is not None:   # a failed step: end the run, free the CPUs
+            run.world.abort = True
+        run.join(60)
     assert not run.is_alive() and run.error is None, run.error
     rep = run.report
     assert rep["completed"] and rep["end_reason"] == "completed", rep

@@ -108,6 +108,13 @@ def test_ground_station_arms_holds_follows_and_disarms_the_real_loop(vehicle):
     assert wait_until(lambda: loop.speed_mm_s == 0 and loop.curv_per_km == 0, timeout=2)
     assert time.monotonic() - quiet < 1.5
     assert loop.sm.state == VS.MANUAL
+    # the loop's own staleness check, without the link's (0, 0): a stick input handed to the loop
+    # directly drives for manual_timeout_s (0.5 s) at most
+    loop.set_manual(1.0, 0.0, time.monotonic_ns())
+    given = time.monotonic()
+    assert wait_until(lambda: loop.speed_mm_s == 500, timeout=0.4), loop.speed_mm_s
+    assert wait_until(lambda: loop.speed_mm_s == 0, timeout=2)
+    assert 0.45 <= time.monotonic() - given < 1.5
 
     gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_NUMBERS["FOLLOW_LINE"])
     assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED

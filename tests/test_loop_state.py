@@ -288,7 +288,22 @@ def test_manual_mode_set_before_arming_arms_into_manual_and_a_fault_ends_it():
     assert sm.state == VS.MANUAL
     w.camera_ok = False
     assert w.tick() & VS.ACT_DISARM
-    assert sm.state == VS.FAULT
+    assert sm.state == VS.FAULT and sm.mode == VS.MODE_HOLD     # the fault ended MANUAL mode
+    w.camera_ok = True
+    w.tick()
+    assert sm.state == VS.READY
+    sm.request_arm()
+    w.tick(2)
+    assert sm.state == VS.STOPPED                     # re-armed into HOLD, not driving by hand
+
+
+def test_a_disarm_ends_manual_mode():
+    sm, seen, w = armed_world()
+    sm.request_mode("manual")
+    w.tick()
+    sm.request_disarm()
+    w.tick()
+    assert sm.state == VS.READY and sm.mode == VS.MODE_HOLD
 
 
 def test_configure_changes_the_line_lost_behaviour_live():
