@@ -240,6 +240,7 @@ class VehicleLoop:
         self.camera.open()
         self._cam_ok = True
         self.link = open_link(cfg.link, now_ns)
+        self.link.on_wait = self.notifier.watchdog   # the boot's HELLO and PARAM_SET waits
         self._link_connected = True
         # run the detector and controller once on the (blank) frame buffer: lazy buffers exist now
         for _ in range(3):

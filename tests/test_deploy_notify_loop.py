@@ -147,6 +147,10 @@ def test_ready_after_hello_watchdog_while_ticking_none_while_stuck(rig) -> None:
     t_ready = listener.first("READY=1", 15.0)
     assert t_ready is not None, "no READY=1 once the MCU answered: " + proc.stderr.read(2000)
     assert relay.hello_at is not None and relay.hello_at < t_ready
+    # ...and meanwhile, waiting for the HELLO, it keeps the watchdog fed: a bounded wait is no hang
+    waiting = [t for t in listener.times("WATCHDOG=1") if t_spawn + 1.0 < t < t_ready]
+    assert len(waiting) >= 3, f"{len(waiting)} WATCHDOG=1 while waiting for the MCU"
+    assert max(b - a for a, b in zip(waiting, waiting[1:])) < WATCHDOG_USEC / 1e6
 
     # 2. the tick pings the watchdog, well inside its interval
     time.sleep(1.0)

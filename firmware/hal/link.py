@@ -112,6 +112,9 @@ class Link:
         # tests); payload is only valid during the call
         self.observer: Callable[[int, int, memoryview], None] | None = None
         self._ack_hit = False
+        # called between the polls of a blocking exchange (HELLO, PARAM_SET at boot): the loop
+        # pings the systemd watchdog from it, since a wait bounded by its timeout is not a hang
+        self.on_wait: Callable[[], None] | None = None
 
     # ---- hooks (backends override) -----------------------------------------------------------
 
@@ -310,6 +313,11 @@ class Link:
 
     # ---- blocking exchanges (boot time, tools; not for the tick) ------------------------------
 
+    def _idle(self) -> None:
+        if self.on_wait is not None:
+            self.on_wait()
+        self._wait(_POLL_SLICE_S)
+
     def _need_link(self, what: str) -> None:
         if not self.connected:
             if not self._want_open:
@@ -341,7 +349,7 @@ class Link:
                     self.port, timeout_s, "" if self.connected else " (%s)" % self.last_error))
             if not self.connected:
                 self.service(self._clock())
-            self._wait(_POLL_SLICE_S)
+            self._idle()
 
     def _exchange(self, send: Callable[[], int], what: str, timeout_s: float) -> P.ParamAck:
         """Send a PARAM_SET/PARAM_GET (again every 0.25 s) until its PARAM_ACK arrives."""
@@ -362,7 +370,7 @@ class Link:
                     raise LinkClosed("%s: link lost during %s (%s)" % (self.port, what, self.last_error))
                 if now >= deadline:
                     raise LinkTimeout("%s: no PARAM_ACK for %s within %g s" % (self.port, what, timeout_s))
-                self._wait(_POLL_SLICE_S)
+                self._idle()
         finally:
             self._ack_wait = -1
 
