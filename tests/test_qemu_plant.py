@@ -1,7 +1,7 @@
 """Realtime closed loop through the QEMU tier: setpoints over USART1 -> the firmware's PI wheel loop ->
 PLANT_OUT on USART2 -> the simulator's vehicle model (tests/hil_sim/vehicle.py) -> encoder counts in
-PLANT_IN -> the firmware. The wheels reach the commanded speed; the command watchdog and a silent
-plant port both end with zero outputs. Wall-clock tolerances are generous (QEMU is realtime but not
+PLANT_IN -> the firmware. The wheels reach the commanded speed (plant paced by the firmware's hold);
+the command watchdog and a silent plant port (free-running) both end with zero outputs. Wall-clock tolerances are generous (QEMU is realtime but not
 deterministic); speeds are checked against the model's own wheel speeds and the MCU's telemetry."""
 from __future__ import annotations
 
@@ -21,10 +21,11 @@ from tests.test_link_contract import CFG, link_config
 
 pytestmark = pytest.mark.timeout(120)
 SPEED_MM_S = 600
-# Half the default wheel PI gains: this rig runs free in realtime (no hold, docs/qemu.md), and its
-# Python plant loop (4 ms period) plus QEMU's byte-per-turn plant port add ~5-10 ms of delay to the
-# wheel loop, where the defaults (tuned for 1 ms plant I/O) can limit-cycle. (The paced HIL run,
-# tests/test_qemu_course.py, uses the defaults.)
+SLICE_US = 4000                     # run_paced: the firmware runs this long between PLANT_INs
+# Half the default wheel PI gains: run() lets this rig run free in realtime (no hold, docs/qemu.md),
+# and its Python plant loop (4 ms period) plus QEMU's byte-per-turn plant port add ~5-10 ms of delay
+# to the wheel loop, where the defaults (tuned for 1 ms plant I/O) can limit-cycle. (run_paced and
+# the paced HIL run, tests/test_qemu_course.py, would track with the defaults.)
 DRIVE = replace(CFG, "drive", wheel_kp=CFG.drive.wheel_kp / 2, wheel_ki=CFG.drive.wheel_ki / 2).drive
 
 
@@ -42,9 +43,44 @@ class Rig:
         link.observer = lambda t, s, p: self.tel.append(P.Telemetry().decode(p)) if t == P.TELEMETRY else None
         self._t = time.monotonic()
         self._next_sp = 0.0
-        self.max_gap = 0.0                   # longest wall-clock gap between two plant steps
-        self.skew = []                       # wall - MCU clock at each PLANT_OUT (QEMU late if it grows)
+        self._wall_minus_mcu: int | None = None   # run_paced: MCU clock -> the time_us clock
+        self._next_sp_us = 0
         mcu.send_plant(0, 0)
+
+    def run_paced(self, mcu_seconds: float, until=None) -> bool:
+        """Like run(), with the plant integrated in the MCU's own clock: each PLANT_IN grants the
+        firmware SLICE_US more (hold_ms) and it holds there until the next one, as in the paced HIL
+        run (tests/hil_sim/realtime.py). However late this Python loop or QEMU runs on a busy host,
+        the wheel loop sees the same plant delay; free-running, a loaded CI host has been seen to
+        push it into a limit cycle (medians 0–600 mm/s, model up to 1.6 m/s)."""
+        mcu = self.mcu
+        t = mcu.last_tick_us()
+        if self._wall_minus_mcu is None:     # time_us stays on the wall clock the first records used
+            self._wall_minus_mcu = time.monotonic_ns() // 1000 - t
+        end = t + int(mcu_seconds * 1e6)
+        while t < end:
+            grant_ms = (t + SLICE_US) // 1000
+            mcu.send_plant(*self.vehicle.encoders(), time_us=t + self._wall_minus_mcu, hold_ms=grant_ms)
+            limit = time.monotonic() + 10.0
+            while mcu.last_tick_us() < grant_ms * 1000:
+                self.link.poll()
+                assert time.monotonic() < limit, "the firmware did not reach its grant within 10 s"
+                time.sleep(0.0002)
+            out = mcu.latest()
+            if out is not None:
+                self.out = out
+                self.outs.append(out)
+            a, b = (self.out.out_a, self.out.out_b) if self.out else (0, 0)
+            t_new = mcu.last_tick_us()
+            self.vehicle.step(a, b, (t_new - t) * 1e-6)
+            t = t_new
+            if self.setpoint is not None and t >= self._next_sp_us:
+                self.link.send_setpoint(*self.setpoint)
+                self._next_sp_us = t + 20_000
+            self.link.poll()
+            if until is not None and until():
+                return True
+        return until is None
 
     def run(self, seconds: float, until=None) -> bool:
         end = time.monotonic() + seconds
@@ -54,9 +90,7 @@ class Rig:
             if out is not None:
                 self.out = out
                 self.outs.append(out)
-                self.skew.append(now - out.time_us * 1e-6)
             a, b = (self.out.out_a, self.out.out_b) if self.out else (0, 0)
-            self.max_gap = max(self.max_gap, now - self._t)
             self.vehicle.step(a, b, min(now - self._t, 0.05))
             self._t = now
             if self.plant_on:
@@ -114,34 +148,20 @@ def test_pi_loop_reaches_the_commanded_wheel_speed(rig):
     assert rig.out.state == P.STATE_DISARMED and (rig.out.out_a, rig.out.out_b) == (0, 0)
     assert rig.vehicle.path_m == 0.0                     # disarmed: nothing moves
     arm_and_drive(rig)
-    rig.run(2.0)                                          # 0.6 m/s at 3 m/s^2: settled well before
-    why = "no window measured"
-    for _ in range(4):                  # a window in which this (free-running) plant kept pace
-        n0, path0, t0 = len(rig.tel), rig.vehicle.path_m, time.monotonic()
-        rig.max_gap = 0.0
-        rig.skew = []
-        rig.run(2.0)
-        qemu_late = max(rig.skew) - min(rig.skew) if rig.skew else 1.0
-        if rig.max_gap >= 0.05 or qemu_late >= 0.05:
-            why = ("the host never gave this realtime loop (plant and QEMU) 2 s without a 50 ms "
-                   "stall (last: plant gap %.0f ms, QEMU late %.0f ms)"
-                   % (rig.max_gap * 1000, qemu_late * 1000))
-            print(why + ": measuring again")
-            continue
-        why = _tracking_problem(rig, rig.tel[n0:], (rig.vehicle.path_m - path0) / (time.monotonic() - t0))
-        if why is None:
-            break
-        print(why + ": measuring again (a busy host delays realtime QEMU)")
-    else:
-        pytest.fail(why)
+    rig.run_paced(2.0)                                    # 0.6 m/s at 3 m/s^2: settled well before
+    n0, path0, t0 = len(rig.tel), rig.vehicle.path_m, rig.mcu.last_tick_us()
+    rig.run_paced(2.0)
+    model_speed = (rig.vehicle.path_m - path0) / ((rig.mcu.last_tick_us() - t0) * 1e-6)
+    why = _tracking_problem(rig, rig.tel[n0:], model_speed)
+    assert why is None, why
     assert rig.out.out_a > 0 and rig.out.out_b > 0 and rig.out.state == P.STATE_ARMED
 
     # the computer goes quiet: the command watchdog ramps down and latches, outputs end at zero
     rig.setpoint = None
-    assert rig.run(5.0, lambda: rig.out.state == P.STATE_FAULT)
+    assert rig.run_paced(5.0, lambda: rig.out.state == P.STATE_FAULT)
     assert rig.out.faults & P.FAULT_COMMAND_TIMEOUT and (rig.out.out_a, rig.out.out_b) == (0, 0)
-    assert rig.run(2.0, lambda: abs(rig.vehicle.speed) < 0.01)
-    assert rig.tel[-1].watchdog_trips == 1
+    assert rig.run_paced(2.0, lambda: abs(rig.vehicle.speed) < 0.01)
+    assert rig.run_paced(1.0, lambda: rig.tel and rig.tel[-1].watchdog_trips == 1)
 
 
 def test_silent_plant_port_latches_plant_lost(rig):
