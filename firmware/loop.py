@@ -335,7 +335,7 @@ class VehicleLoop:
         """Adopt a validated new configuration between ticks (a ground station's PARAM_SET).
 
         Called from another thread: the new detector and controller are built and warmed up here,
-        off the tick, and handed over with one attribute store; the link task swaps them in, sends
+        off the tick, and handed over through a one-slot deque; the link task swaps them in, sends
         the MCU the [drive] values that changed and retunes the state machine's line-lost
         behaviour. The controller keeps its last outputs, so the vehicle does not lurch.
         """
