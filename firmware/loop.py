@@ -145,6 +145,14 @@ class GpioButton:
             self.fd = -1
 
 
+def _warm_up(detector, controller, blank: np.ndarray) -> None:
+    """Run a new detector and controller on a blank frame, so their lazy buffers exist before
+    the first tick uses them; the controller then forgets that history."""
+    for _ in range(3):
+        controller.update(detector.detect(blank), blank, 0)
+    controller.reset()
+
+
 class VehicleLoop:
     """Owns the devices, the detector, the controller, the state machine and the task table."""
 
@@ -242,10 +250,7 @@ class VehicleLoop:
         self.link = open_link(cfg.link, now_ns)
         self.link.on_wait = self.notifier.watchdog   # the boot's HELLO and PARAM_SET waits
         self._link_connected = True
-        # run the detector and controller once on the (blank) frame buffer: lazy buffers exist now
-        for _ in range(3):
-            self.controller.update(self.detector.detect(self.frame), self.frame, 0)
-        self.controller.reset()
+        _warm_up(self.detector, self.controller, self.frame)   # the frame buffer is still blank
         self._build_scheduler()
         self._set_bridge_state()
         self.last_frame_ns = self.clock.now_ns()    # frame_timeout_ms counts from here
@@ -342,10 +347,7 @@ class VehicleLoop:
         from firmware.vision import LineDetector
         det = LineDetector(cfg)
         ctl = make_controller(cfg)
-        blank = np.zeros_like(self.frame)
-        for _ in range(3):
-            ctl.update(det.detect(blank), blank, 0)
-        ctl.reset()
+        _warm_up(det, ctl, np.zeros_like(self.frame))
         self._retune.append((cfg, det, ctl))
 
     def request_stop(self) -> None:

@@ -61,6 +61,19 @@ class Run(threading.Thread):
         return r.s[-1] if r is not None and r.s else 0.0
 
 
+def start_straight(tmp_path, length_m: float) -> tuple[Run, int]:
+    """A `--gcs udpin:127.0.0.1:PORT --wait-arm` run on a straight course, started; (run, PORT)."""
+    course_file = tmp_path / "long.json"
+    course_file.write_text(json.dumps({"name": "long straight", "line_width_m": 0.05,
+                                       "line_color": "yellow", "segments": [{"straight": length_m}]}))
+    port = free_udp_port()
+    (tmp_path / "work").mkdir()
+    run = Run(load_course(str(course_file)), gcs=f"udpin:127.0.0.1:{port}", wait_arm=True,
+              workdir=tmp_path / "work")
+    run.start()
+    return run, port
+
+
 def test_wait_arm_needs_a_ground_station():
     course = load_course(None)
     with pytest.raises(UsageError, match="--wait-arm: needs --gcs"):
@@ -72,14 +85,7 @@ def test_wait_arm_needs_a_ground_station():
 
 def test_a_ground_station_arms_holds_retunes_drives_and_finishes_the_simulated_vehicle(tmp_path):
     build("host")
-    course_file = tmp_path / "long.json"
-    course_file.write_text(json.dumps({"name": "long straight", "line_width_m": 0.05,
-                                       "line_color": "yellow", "segments": [{"straight": 15.0}]}))
-    port = free_udp_port()
-    run = Run(load_course(str(course_file)), gcs=f"udpin:127.0.0.1:{port}", wait_arm=True,
-              workdir=tmp_path / "work")
-    (tmp_path / "work").mkdir()
-    run.start()
+    run, port = start_straight(tmp_path, 15.0)
     gcs = Gcs(port)
     try:
         # the vehicle program comes up and waits, disarmed, while the simulated clock runs on
@@ -137,14 +143,7 @@ def test_mavproxy_arms_holds_and_retunes_the_simulated_vehicle(tmp_path):
     if not MAVPROXY.exists():
         pytest.fail("MAVProxy is not installed in .venv (make test installs it)")
     build("host")
-    course_file = tmp_path / "long.json"
-    course_file.write_text(json.dumps({"name": "long straight", "line_width_m": 0.05,
-                                       "line_color": "yellow", "segments": [{"straight": 30.0}]}))
-    port = free_udp_port()
-    (tmp_path / "work").mkdir()
-    run = Run(load_course(str(course_file)), gcs=f"udpin:127.0.0.1:{port}", wait_arm=True,
-              workdir=tmp_path / "work")
-    run.start()
+    run, port = start_straight(tmp_path, 30.0)
     mp = MavProxy(port, tmp_path)
     try:
         assert mp.wait_for("Detected vehicle 1:1", 90), mp.text()

@@ -47,6 +47,14 @@ class Rig:
         self._next_sp_us = 0
         mcu.send_plant(0, 0)
 
+    def _take_outputs(self) -> tuple[int, int]:
+        """Record the newest PLANT_OUT, if one came; the motor outputs the plant applies now."""
+        out = self.mcu.latest()
+        if out is not None:
+            self.out = out
+            self.outs.append(out)
+        return (self.out.out_a, self.out.out_b) if self.out else (0, 0)
+
     def run_paced(self, mcu_seconds: float, until=None) -> bool:
         """Like run(), with the plant integrated in the MCU's own clock: each PLANT_IN grants the
         firmware SLICE_US more (hold_ms) and it holds there until the next one, as in the paced HIL
@@ -66,11 +74,7 @@ class Rig:
                 self.link.poll()
                 assert time.monotonic() < limit, "the firmware did not reach its grant within 10 s"
                 time.sleep(0.0002)
-            out = mcu.latest()
-            if out is not None:
-                self.out = out
-                self.outs.append(out)
-            a, b = (self.out.out_a, self.out.out_b) if self.out else (0, 0)
+            a, b = self._take_outputs()
             t_new = mcu.last_tick_us()
             self.vehicle.step(a, b, (t_new - t) * 1e-6)
             t = t_new
@@ -86,11 +90,7 @@ class Rig:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             now = time.monotonic()
-            out = self.mcu.latest()
-            if out is not None:
-                self.out = out
-                self.outs.append(out)
-            a, b = (self.out.out_a, self.out.out_b) if self.out else (0, 0)
+            a, b = self._take_outputs()
             self.vehicle.step(a, b, min(now - self._t, 0.05))
             self._t = now
             if self.plant_on:

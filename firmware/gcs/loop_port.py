@@ -19,7 +19,7 @@ from .port import VehicleSnapshot
 log = logging.getLogger("firmware.gcs")
 
 LOOP_MODES = {"FOLLOW_LINE": "follow", "HOLD": "hold", "MANUAL": "manual"}
-MODE_NAMES = {VS.MODE_FOLLOW: "FOLLOW_LINE", VS.MODE_HOLD: "HOLD", VS.MODE_MANUAL: "MANUAL"}
+MODE_NAMES = {VS.MODES[loop]: mav for mav, loop in LOOP_MODES.items()}   # state machine mode -> name
 RATIO_MIN_FRAMES = 10                                     # line-found ratio over at least this many
 
 
