@@ -135,14 +135,13 @@ def _start_gcs_client(port: int, seconds: float) -> subprocess.Popen:
 
 def _loop_run(cfg_path: Path, with_gcs: bool) -> dict:
     """One steady-state run of the real loop; its own stats(), plus the link's when active."""
-    from firmware.loop import VehicleLoop
+    from firmware.__main__ import build_vehicle, release
     overlay = cfg_path.with_name("gcs.toml")
     overlay.write_text('[gcs]\nenabled = true\nurl = "udpin:127.0.0.1:0"\n')
     cfg = load_config(cfg_path, overlay)
-    loop = VehicleLoop(cfg)
+    loop = build_vehicle(cfg)
     link = client = None
     try:
-        loop.start()
         if with_gcs:
             link = GcsLink(cfg, LoopPort(loop), overlay=overlay).start()
             client = _start_gcs_client(link.local_address[1], LOOP_SECONDS + 3.0)
@@ -152,7 +151,7 @@ def _loop_run(cfg_path: Path, with_gcs: bool) -> dict:
             stats["gcs"] = link.stats()
         return stats
     finally:
-        loop.shutdown("bench")             # first: zero and DISARM while the MCU still hears us
+        release(loop, "bench")             # first: zero and DISARM while the MCU still hears us
         if link is not None:
             link.stop()
         if client is not None:

@@ -5,7 +5,7 @@ at the loop rate, so every tick has a new frame) and the host build of the MCU p
 timer pacing, default scheduler (no SCHED_FIFO: what an unprivileged user gets). Figures are the
 steady state after the first READY. A third run at 100 Hz with SCHED_FIFO (`_fifo` suffix) shows
 what `[realtime] sched_priority` buys, where the OS permits it. `loop_alloc_bytes_per_tick` is from a separate run under
-tracemalloc (`--alloc-check`), which slows the tick, so it is not timed.
+tracemalloc (bench/alloc_probe.py), which slows the tick, so it is not timed.
 """
 from __future__ import annotations
 
@@ -20,12 +20,12 @@ RATES = (100, 200)
 SECONDS = 8.0
 
 
-def _run(args: list[str], timeout: float) -> dict:
-    r = subprocess.run([sys.executable, "-m", "firmware", *args], cwd=REPO, capture_output=True,
+def _run(args: list[str], timeout: float, module: str = "firmware") -> dict:
+    r = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, capture_output=True,
                        text=True, timeout=timeout)
     if r.returncode != 0:
-        raise RuntimeError("python -m firmware failed (exit %d): %s"
-                           % (r.returncode, r.stderr.strip().splitlines()[-1:]))
+        raise RuntimeError("python -m %s failed (exit %d): %s"
+                           % (module, r.returncode, r.stderr.strip().splitlines()[-1:]))
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
@@ -78,8 +78,8 @@ def measure() -> dict[str, float | int | str]:
                                link={"baud": 1000000, "link_timeout_ms": 2000},
                                loop={"rate_hz": 500.0, "status_period_s": 1.0})
             a = _run(["--config", str(cfg), "--max-ticks", str(1000 + 2000 + 10000),
-                      "--alloc-check", "1000", "--quiet"], timeout=240)["alloc"]
-            # growth over the second half of the measured ticks (firmware/loop.py alloc_check)
+                      "--warmup", "1000"], timeout=240, module="bench.alloc_probe")["alloc"]
+            # growth over the second half of the measured ticks (bench/alloc_probe.py alloc_check)
             out["loop_alloc_bytes_per_tick"] = round(a["bytes_per_tick"], 3)
             out["loop_alloc_growth_bytes"] = a["growth_bytes"]
             out["loop_alloc_growth_ticks"] = a["growth_ticks"]

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from firmware.config import Config
+from firmware.events import EV_MISSION, pack_mission
 from firmware.vision.forks import SIDE_LEFT, SIDE_NEAREST, SIDE_RIGHT, RouteSensor
 
 FOLLOW, FORK, STATION, FINISH = range(4)
@@ -187,7 +188,7 @@ class MissionRunner:
         self.sensor = RouteSensor(cfg, colors, m.marker_color, m.marker_min_across_m,
                                   m.marker_max_length_m)
         self._color_index = {c: i for i, c in enumerate(colors)}
-        self.events = events            # firmware.scheduler.EventRing, or None
+        self.events = events            # firmware.events.EventRing, or None
         self.current = 0
         self.prefer = -1
         self.side = SIDE_NEAREST
@@ -223,7 +224,7 @@ class MissionRunner:
 
     def _push(self, what: int, arg: int, now: int) -> None:
         if self.events is not None:
-            self.events.push(20, (self.index & 0xFF) | what << 8 | (arg & 0xFFFF) << 16, now)
+            self.events.push(EV_MISSION, pack_mission(self.index, what, arg), now)
 
     def _next(self, now: int) -> None:
         """Advance to the next step that waits for something (follow steps act at once)."""

@@ -1,4 +1,4 @@
-"""The fixed-rate task table (after ArduPilot's AP_Scheduler) and the loop's preallocated records.
+"""The fixed-rate task table (after ArduPilot's AP_Scheduler) and its timing histograms.
 
 One control task runs every tick; the other tasks of the table run after it when their own period
 has elapsed. Every task has a rate (Hz) and a time budget (µs); runs that exceed the budget are
@@ -80,46 +80,11 @@ class Histogram:
         self.over = 0
 
 
-class EventRing:
-    """Events as integer codes (code, arg, t_ns) in a preallocated ring: the tick records, the log
-    task formats. When full the oldest event is overwritten and `dropped` counts it."""
-
-    __slots__ = ("size", "codes", "args", "times", "head", "tail", "dropped")
-
-    def __init__(self, size: int = 256) -> None:
-        self.size = size
-        self.codes = array("q", bytes(8 * size))
-        self.args = array("q", bytes(8 * size))
-        self.times = array("q", bytes(8 * size))
-        self.head = 0               # next write
-        self.tail = 0               # next read
-        self.dropped = 0
-
-    def push(self, code: int, arg: int, t_ns: int) -> None:
-        i = self.head % self.size
-        self.codes[i] = code
-        self.args[i] = arg
-        self.times[i] = t_ns
-        self.head += 1
-        if self.head - self.tail > self.size:
-            self.tail += 1
-            self.dropped += 1
-
-    def pending(self) -> int:
-        return self.head - self.tail
-
-    def pop(self) -> tuple[int, int, int]:
-        """The oldest unread event (call only when pending() > 0; allocates a tuple: log task only)."""
-        i = self.tail % self.size
-        self.tail += 1
-        return self.codes[i], self.args[i], self.times[i]
-
-
 class Task:
     """One row of the task table."""
 
     __slots__ = ("name", "fn", "rate_hz", "budget_ns", "period_ns", "next_ns", "runs", "overruns",
-                 "max_ns")
+                 "max_ns", "last_ns", "last_cpu_ns")
 
     def __init__(self, name: str, fn: Callable[[int], None], rate_hz: float, budget_us: int) -> None:
         self.name = name
@@ -131,6 +96,8 @@ class Task:
         self.runs = 0
         self.overruns = 0
         self.max_ns = 0
+        self.last_ns = 0            # wall time of the last run
+        self.last_cpu_ns = 0        # CPU time of the last run (measured for the control task only)
 
 
 class Scheduler:
@@ -138,7 +105,7 @@ class Scheduler:
 
     __slots__ = ("clock", "control", "tasks", "pacing", "period_ns", "wait_frame", "wait_tick",
                  "on_tick_end", "idle_timeout_ns", "jitter", "tick_cpu", "tick_wall", "ticks",
-                 "missed", "stop", "tick_seq", "started_ns", "last_start_ns")
+                 "missed", "stop", "tick_seq", "started_ns", "last_start_ns", "last_jitter_ns")
 
     def __init__(self, clock, control: Task, tasks: list[Task], pacing: str = "timer",
                  wait_frame: Callable[[int], bool] | None = None,
@@ -165,6 +132,7 @@ class Scheduler:
         self.tick_seq = 0
         self.started_ns = 0
         self.last_start_ns = 0
+        self.last_jitter_ns = 0                 # this tick's entry in `jitter`
 
     def reset_stats(self) -> None:
         self.jitter.reset()
@@ -190,13 +158,15 @@ class Scheduler:
             if pacing == "timer":
                 clock.sleep_until(deadline)
                 start = clock.now_ns()
+                self.last_jitter_ns = start - deadline
                 self.jitter.add(start - deadline)
             elif pacing == "camera":
                 self.wait_frame(self.idle_timeout_ns)
                 start = clock.now_ns()
                 if self.last_start_ns:
                     d = start - self.last_start_ns - period
-                    self.jitter.add(d if d >= 0 else -d)
+                    self.last_jitter_ns = d if d >= 0 else -d
+                    self.jitter.add(self.last_jitter_ns)
             else:
                 seq = self.wait_tick(1.0)
                 if seq == 0:
@@ -226,6 +196,8 @@ class Scheduler:
         dc = _cpu() - c0
         dw = _now() - w0
         c.runs += 1
+        c.last_ns = dw
+        c.last_cpu_ns = dc
         self.tick_cpu.add(dc)
         self.tick_wall.add(dw)
         if dw > c.budget_ns:

@@ -9,7 +9,7 @@
     any state but BOOT ──camera lost / link lost / MCU fault / version mismatch──▶ FAULT (zero, DISARM)
     FAULT ──causes gone──▶ READY (link loss: ──▶ BOOT, the MCU may have rebooted)
 
-Pure logic, no I/O: `step()` takes this tick's facts and returns an action bitmask (ACT_*) the loop
+Pure logic, no I/O: `step(StepInput)` takes this tick's facts and returns an action bitmask (ACT_*) the loop
 performs; `speed_factor` and `hold_curvature` say how to command. Requests from other threads
 (`request_arm/disarm/mode/clear`) are single attribute stores, atomic under the GIL, consumed by the
 next tick: a MAVLink thread or a button may call them at any time.
@@ -118,106 +118,31 @@ class VehicleStateMachine:
         if self.on_transition is not None:
             self.on_transition(old, new, why, self.causes, now)
 
-    def step(self, now: int, new_frame: bool, found: bool, camera_ok: bool, link_ok: bool,
-             booted: bool, version_ok: bool, mcu_state: int, mcu_faults: int) -> int:
-        """Advance one tick; returns ACT_* bits for the loop to send."""
-        act = 0
-        if new_frame:
-            self.found_run = self.found_run + 1 if found else 0
+    def step(self, inp: "StepInput") -> int:
+        """Advance one tick on this tick's facts; returns ACT_* bits for the loop to send."""
+        now = inp.now
+        if inp.new_frame:
+            self.found_run = self.found_run + 1 if inp.found else 0
         if self._req_mode >= 0:
             self.mode = self._req_mode
             self._req_mode = -1
-        causes = 0
-        if not camera_ok:
-            causes |= CAUSE_CAMERA
-        if not link_ok:
-            causes |= CAUSE_LINK
-        if not version_ok:
-            causes |= CAUSE_VERSION
-        elif booted and link_ok and (mcu_faults or mcu_state == protocol.STATE_FAULT
-                                     or mcu_state == protocol.STATE_ESTOP):
-            causes |= CAUSE_MCU
-        self.causes = causes
-        state = self.state
-
+        self.causes = _causes(inp)
+        act = 0
         if self._req_clear:
             self._req_clear = False
             act |= ACT_CLEAR
-        if state == BOOT:
-            if causes & (CAUSE_CAMERA | CAUSE_VERSION):
-                self._go(FAULT, WHY_FAULT, now)
-                act |= ACT_DISARM
-            elif booted and causes == 0:
-                self._go(READY, WHY_BOOTED, now)
-        elif causes:
-            if state != FAULT:
-                self._go(FAULT, WHY_FAULT, now)
-                self.next_auto_ns = now + _RETRY_NS
-                act |= ACT_DISARM
-            elif causes == CAUSE_MCU and self.auto_arm and now >= self.next_auto_ns \
-                    and not mcu_faults & protocol.FAULT_ESTOP:
-                act |= ACT_CLEAR                 # bench / simulator: clear what is not an e-stop
-                self.next_auto_ns = now + _RETRY_NS
-        elif state == FAULT:
-            if not booted:
-                self._go(BOOT, WHY_RELINK, now)
-            else:
-                self._go(READY, WHY_FAULT_CLEAR, now)
-                self.next_auto_ns = now + _RETRY_NS
-        elif state == READY:
-            if self._req_disarm:
-                self._req_disarm = False
-                self._req_arm = False
-            if mcu_state == protocol.STATE_ARMED and now - self.entered_ns > _SETTLE_NS:
-                act |= ACT_DISARM                # nobody armed it through us: not ours to drive
-                self.entered_ns = now            # (telemetry lags a DISARM we just sent: wait)
-            elif self._req_arm or (self.auto_arm and now >= self.next_auto_ns):
-                self._req_arm = False
-                act |= ACT_ARM
-                self.arm_deadline_ns = now + _ARM_TIMEOUT_NS
-                self._go(ARMING, WHY_ARM_REQ, now)
-        elif state == ARMING:
-            if self._req_disarm:
-                self._req_disarm = False
-                act |= ACT_DISARM
-                self._go(READY, WHY_DISARM_REQ, now)
-            elif mcu_state == protocol.STATE_ARMED:
-                if self.mode == MODE_MANUAL:
-                    self._go(MANUAL, WHY_MANUAL, now)
-                elif self.found_run >= self._reacquire and self.mode == MODE_FOLLOW:
-                    self._go(FOLLOWING, WHY_MCU_ARMED, now)
-                else:
-                    self._go(STOPPED, WHY_MCU_ARMED, now)
-            elif now >= self.arm_deadline_ns:
-                self.next_auto_ns = now + _RETRY_NS
-                self._go(READY, WHY_ARM_TIMEOUT, now)
-        else:                                    # FOLLOWING, LINE_LOST, STOPPED: armed
-            if self._req_disarm:
-                self._req_disarm = False
-                act |= ACT_DISARM
-                self._go(READY, WHY_DISARM_REQ, now)
-            elif mcu_state != protocol.STATE_ARMED:
-                self.next_auto_ns = now + _RETRY_NS
-                self._go(READY, WHY_MCU_DISARMED, now)
-            elif self.mode == MODE_MANUAL:
-                if state != MANUAL:
-                    self._go(MANUAL, WHY_MANUAL, now)
-            elif self.mode == MODE_HOLD:
-                if state != STOPPED:
-                    self._go(STOPPED, self.hold_why, now)
-            elif state == MANUAL:                # back to following: drive only once the line is seen
-                self._go(FOLLOWING if self.found_run >= self._reacquire else STOPPED,
-                         WHY_MANUAL_END, now)
-            elif state == FOLLOWING:
-                if new_frame and not found:
-                    self.lost_since_ns = now
-                    self._go(LINE_LOST, WHY_LINE_LOST, now)
-            elif self.found_run >= self._reacquire:
-                self._go(FOLLOWING, WHY_LINE_SEEN, now)
-            elif state == LINE_LOST and now - self.lost_since_ns >= self._lost_timeout_ns:
-                self._go(STOPPED, WHY_LOST_TIMEOUT, now)
+        if self.state == BOOT:
+            act |= self._in_boot(inp)
+        elif self.causes:
+            act |= self._faulted(inp)
+        else:
+            act |= _HANDLERS[self.state](self, inp)
         self._req_arm = self._req_arm and self.state <= READY   # an arm request waits in BOOT/READY only
 
+        self._outputs()
+        return act
+
+    def _outputs(self) -> None:
         state = self.state
         if state == FOLLOWING:
             self.speed_factor = 1.0
@@ -228,4 +153,144 @@ class VehicleStateMachine:
         else:
             self.speed_factor = 0.0
             self.hold_curvature = False
-        return act
+
+    # ---- the transitions: one handler per state (the table _HANDLERS below) ------------------
+
+    def _in_boot(self, inp: "StepInput") -> int:
+        if self.causes & (CAUSE_CAMERA | CAUSE_VERSION):
+            self._go(FAULT, WHY_FAULT, inp.now)
+            return ACT_DISARM
+        if inp.booted and self.causes == 0:
+            self._go(READY, WHY_BOOTED, inp.now)
+        return 0
+
+    def _faulted(self, inp: "StepInput") -> int:
+        """Any state but BOOT with a cause: FAULT (zero, DISARM); in FAULT the bench's auto clear."""
+        now = inp.now
+        if self.state != FAULT:
+            self._go(FAULT, WHY_FAULT, now)
+            self.next_auto_ns = now + _RETRY_NS
+            return ACT_DISARM
+        if self.causes == CAUSE_MCU and self.auto_arm and now >= self.next_auto_ns \
+                and not inp.mcu_faults & protocol.FAULT_ESTOP:
+            self.next_auto_ns = now + _RETRY_NS
+            return ACT_CLEAR                     # bench / simulator: clear what is not an e-stop
+        return 0
+
+    def _fault_gone(self, inp: "StepInput") -> int:
+        if not inp.booted:
+            self._go(BOOT, WHY_RELINK, inp.now)
+        else:
+            self._go(READY, WHY_FAULT_CLEAR, inp.now)
+            self.next_auto_ns = inp.now + _RETRY_NS
+        return 0
+
+    def _ready(self, inp: "StepInput") -> int:
+        now = inp.now
+        if self._req_disarm:
+            self._req_disarm = False
+            self._req_arm = False
+        if inp.mcu_state == protocol.STATE_ARMED and now - self.entered_ns > _SETTLE_NS:
+            self.entered_ns = now                # (telemetry lags a DISARM we just sent: wait)
+            return ACT_DISARM                    # nobody armed it through us: not ours to drive
+        if self._req_arm or (self.auto_arm and now >= self.next_auto_ns):
+            self._req_arm = False
+            self.arm_deadline_ns = now + _ARM_TIMEOUT_NS
+            self._go(ARMING, WHY_ARM_REQ, now)
+            return ACT_ARM
+        return 0
+
+    def _arming(self, inp: "StepInput") -> int:
+        now = inp.now
+        if self._req_disarm:
+            self._req_disarm = False
+            self._go(READY, WHY_DISARM_REQ, now)
+            return ACT_DISARM
+        if inp.mcu_state == protocol.STATE_ARMED:
+            if self.mode == MODE_MANUAL:
+                self._go(MANUAL, WHY_MANUAL, now)
+            elif self.found_run >= self._reacquire and self.mode == MODE_FOLLOW:
+                self._go(FOLLOWING, WHY_MCU_ARMED, now)
+            else:
+                self._go(STOPPED, WHY_MCU_ARMED, now)
+        elif now >= self.arm_deadline_ns:
+            self.next_auto_ns = now + _RETRY_NS
+            self._go(READY, WHY_ARM_TIMEOUT, now)
+        return 0
+
+    def _armed(self, inp: "StepInput") -> int:
+        """FOLLOWING, LINE_LOST, STOPPED, MANUAL: disarm, MCU gone, the mode, the line."""
+        now = inp.now
+        state = self.state
+        if self._req_disarm:
+            self._req_disarm = False
+            self._go(READY, WHY_DISARM_REQ, now)
+            return ACT_DISARM
+        if inp.mcu_state != protocol.STATE_ARMED:
+            self.next_auto_ns = now + _RETRY_NS
+            self._go(READY, WHY_MCU_DISARMED, now)
+        elif self.mode == MODE_MANUAL:
+            if state != MANUAL:
+                self._go(MANUAL, WHY_MANUAL, now)
+        elif self.mode == MODE_HOLD:
+            if state != STOPPED:
+                self._go(STOPPED, self.hold_why, now)
+        elif state == MANUAL:                    # back to following: drive only once the line is seen
+            self._go(FOLLOWING if self.found_run >= self._reacquire else STOPPED,
+                     WHY_MANUAL_END, now)
+        elif state == FOLLOWING:
+            if inp.new_frame and not inp.found:
+                self.lost_since_ns = now
+                self._go(LINE_LOST, WHY_LINE_LOST, now)
+        elif self.found_run >= self._reacquire:
+            self._go(FOLLOWING, WHY_LINE_SEEN, now)
+        elif state == LINE_LOST and now - self.lost_since_ns >= self._lost_timeout_ns:
+            self._go(STOPPED, WHY_LOST_TIMEOUT, now)
+        return 0
+
+
+class StepInput:
+    """This tick's facts for `VehicleStateMachine.step` (the loop fills one record every tick)."""
+
+    __slots__ = ("now", "new_frame", "found", "camera_ok", "link_ok", "booted", "version_ok",
+                 "mcu_state", "mcu_faults")
+
+    def __init__(self, now: int = 0, new_frame: bool = False, found: bool = False,
+                 camera_ok: bool = True, link_ok: bool = True, booted: bool = True,
+                 version_ok: bool = True, mcu_state: int = 0, mcu_faults: int = 0) -> None:
+        self.now = now
+        self.new_frame = new_frame
+        self.found = found
+        self.camera_ok = camera_ok
+        self.link_ok = link_ok
+        self.booted = booted
+        self.version_ok = version_ok
+        self.mcu_state = mcu_state
+        self.mcu_faults = mcu_faults
+
+
+def _causes(inp: StepInput) -> int:
+    """The fault causes this tick (an MCU fault counts only on a booted, live link)."""
+    causes = 0
+    if not inp.camera_ok:
+        causes |= CAUSE_CAMERA
+    if not inp.link_ok:
+        causes |= CAUSE_LINK
+    if not inp.version_ok:
+        causes |= CAUSE_VERSION
+    elif inp.booted and inp.link_ok and (inp.mcu_faults or inp.mcu_state == protocol.STATE_FAULT
+                                         or inp.mcu_state == protocol.STATE_ESTOP):
+        causes |= CAUSE_MCU
+    return causes
+
+
+# state -> its handler when no fault cause is present (BOOT and faults are handled before)
+_HANDLERS = {
+    READY: VehicleStateMachine._ready,
+    ARMING: VehicleStateMachine._arming,
+    FAULT: VehicleStateMachine._fault_gone,
+    FOLLOWING: VehicleStateMachine._armed,
+    LINE_LOST: VehicleStateMachine._armed,
+    STOPPED: VehicleStateMachine._armed,
+    MANUAL: VehicleStateMachine._armed,
+}

@@ -14,7 +14,7 @@ from firmware.config import load_config
 from firmware.gcs import GcsLink
 from firmware.gcs.loop_port import LoopPort
 from firmware.gcs.port import MODE_NUMBERS, STATE_NUMBERS
-from firmware.loop import VehicleLoop
+from firmware.__main__ import build_vehicle, release
 from tests.hil_sim.mcu_runner import HostMcu, build
 from tests.test_gcs_support import Gcs, mav, wait_until
 from tests.test_loop_run import make_frames, write_config
@@ -37,8 +37,7 @@ def vehicle(tmp_path):
         overlay = tmp_path / "overlay.toml"
         overlay.write_text('[gcs]\nenabled = true\nurl = "udpin:127.0.0.1:0"\n')
         cfg = load_config(main, overlay)
-        loop = VehicleLoop(cfg)
-        loop.start()
+        loop = build_vehicle(cfg)
         runner = threading.Thread(target=loop.run, name="loop", daemon=True)
         runner.start()
         link = GcsLink(cfg, LoopPort(loop), overlay=overlay).start()
@@ -48,9 +47,9 @@ def vehicle(tmp_path):
         finally:
             gcs.close()
             link.stop()
-            loop.request_stop()
+            loop.commands.stop()
             runner.join(10)
-            loop.shutdown("test end")
+            release(loop, "test end")
             # the loop froze and disabled the GC at READY: give this test process its GC back
             if loop._on_gc in gc.callbacks:
                 gc.callbacks.remove(loop._on_gc)
@@ -107,10 +106,10 @@ def test_ground_station_arms_holds_follows_and_disarms_the_real_loop(vehicle):
     assert gcs.text(lambda t: "MANUAL_CONTROL timeout" in t, 5) is not None, gcs.texts
     assert wait_until(lambda: loop.speed_mm_s == 0 and loop.curv_per_km == 0, timeout=2)
     assert time.monotonic() - quiet < 1.5
-    assert loop.sm.state == VS.MANUAL
+    assert loop.p.sm.state == VS.MANUAL
     # the loop's own staleness check, without the link's (0, 0): a stick input handed to the loop
     # directly drives for manual_timeout_s (0.5 s) at most
-    loop.set_manual(1.0, 0.0, time.monotonic_ns())
+    loop.commands.manual(1.0, 0.0, time.monotonic_ns())
     given = time.monotonic()
     assert wait_until(lambda: loop.speed_mm_s == 500, timeout=0.4), loop.speed_mm_s
     assert wait_until(lambda: loop.speed_mm_s == 0, timeout=2)
@@ -130,23 +129,23 @@ def test_param_set_on_the_real_loop_is_live_and_survives_a_restart(vehicle):
     loop, link, gcs, overlay = vehicle
     assert gcs.connect() is not None
     assert hb_state(gcs, "READY", False) is not None, gcs.texts
-    assert wait_until(lambda: abs(loop.controller.speed_m_s - 0.5) < 1e-9, timeout=5)  # the default
-    old = loop.controller
+    assert wait_until(lambda: abs(loop.p.controller.speed_m_s - 0.5) < 1e-9, timeout=5)  # the default
+    old = loop.p.controller
     gcs.m.mav.param_set_send(1, 1, b"LOOP_SPEED", 0.35, mav.MAV_PARAM_TYPE_REAL32)
     pv = gcs.param("LOOP_SPEED")
     assert pv is not None and abs(pv.param_value - 0.35) < 1e-6
     assert link.port.applied_changes == {"loop.speed_m_s": 0.35}
     # live: the running loop adopted a new controller with the new speed, no MCU value changed
     assert wait_until(lambda: loop.retunes == 1, timeout=5)
-    assert loop.controller is not old and loop.cfg.loop.speed_m_s == 0.35
-    assert wait_until(lambda: abs(loop.controller.speed_m_s - 0.35) < 1e-9, timeout=5)
+    assert loop.p.controller is not old and loop.cfg.loop.speed_m_s == 0.35
+    assert wait_until(lambda: abs(loop.p.controller.speed_m_s - 0.35) < 1e-9, timeout=5)
     assert loop.retune_sent == 0
     # a [drive] value goes on to the MCU as a PARAM_SET, which it accepts
     gcs.m.mav.param_set_send(1, 1, b"DRV_ACCEL", 2.5, mav.MAV_PARAM_TYPE_REAL32)
     assert gcs.param("DRV_ACCEL") is not None
     assert wait_until(lambda: loop.retunes == 2 and loop.retune_sent == 1, timeout=5)
-    assert wait_until(lambda: loop.link.param_ack.id == P.P_ACCEL, timeout=5)
-    assert loop.link.param_ack.status == P.ACK_OK and loop.link.param_ack.value == 2500.0
+    assert wait_until(lambda: loop.p.link.param_ack.id == P.P_ACCEL, timeout=5)
+    assert loop.p.link.param_ack.status == P.ACK_OK and loop.p.link.param_ack.value == 2500.0
     # saved: a restart with the same files starts with both values
     assert "speed_m_s = 0.35" in overlay.read_text()
     again = load_config(*loop.cfg.sources[1:])

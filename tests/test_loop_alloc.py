@@ -1,5 +1,5 @@
 """The steady-state tick allocates nothing: ≥ 10,000 ticks of the real loop (replay camera at
-500 fps, host MCU build on a pty) under tracemalloc, through `python -m firmware --alloc-check`."""
+500 fps, host MCU build on a pty) under tracemalloc, through `python -m bench.alloc_probe` (a command, not an import)."""
 from __future__ import annotations
 
 import json
@@ -25,8 +25,8 @@ def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path):
                            link={"baud": 1000000, "link_timeout_ms": 2000},
                            loop={"rate_hz": 500.0, "status_period_s": 1.0})
         total = WARMUP + 2000 + MEASURED                 # warm-up, traced warm-up, measured
-        r = subprocess.run([sys.executable, "-m", "firmware", "--config", str(cfg),
-                            "--max-ticks", str(total), "--alloc-check", str(WARMUP)],
+        r = subprocess.run([sys.executable, "-m", "bench.alloc_probe", "--config", str(cfg),
+                            "--max-ticks", str(total), "--warmup", str(WARMUP)],
                            cwd=REPO, capture_output=True, text=True, timeout=220)
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout.strip().splitlines()[-1])["alloc"]

@@ -5,7 +5,8 @@ from __future__ import annotations
 import time
 
 from firmware.hal.clock import MonotonicClock
-from firmware.scheduler import EventRing, Histogram, Scheduler, Task
+from firmware.events import EventRing
+from firmware.scheduler import Histogram, Scheduler, Task
 
 MS = 1_000_000
 
@@ -107,8 +108,10 @@ def test_event_ring_keeps_order_and_counts_overwrites():
     for i in range(6):
         r.push(i, i * 10, i * 100)
     assert r.dropped == 2 and r.pending() == 4
-    assert [r.pop() for _ in range(4)] == [(i, i * 10, i * 100) for i in range(2, 6)]
+    assert [r.pop() for _ in range(4)] == [(i, i * 10, 0.0, "", i * 100) for i in range(2, 6)]
     assert r.pending() == 0
+    r.push(7, 1, 5, value=2.5, text="why")          # the values captured at the event
+    assert r.pop() == (7, 1, 2.5, "why", 5)
 
 
 def test_monotonic_clock_never_wakes_early():

@@ -41,8 +41,9 @@ class World:
         acts = 0
         for _ in range(n):
             self.t += 10 * MS
-            act = self.sm.step(self.t, self.new_frame, self.found, self.camera_ok, self.link_ok,
-                               self.booted, self.version_ok, self.mcu_state, self.mcu_faults)
+            act = self.sm.step(VS.StepInput(self.t, self.new_frame, self.found, self.camera_ok,
+                                            self.link_ok, self.booted, self.version_ok,
+                                            self.mcu_state, self.mcu_faults))
             if act & VS.ACT_ARM:
                 self.mcu_state = P.STATE_ARMED         # the MCU accepts
             if act & VS.ACT_DISARM and self.mcu_state == P.STATE_ARMED:
@@ -212,10 +213,11 @@ def test_arm_refused_times_out_back_to_ready():
     w = World(sm)
     w.tick()
     sm.request_arm()
-    w.sm.step(w.t + 1, True, True, True, True, True, True, P.STATE_DISARMED, 0)
+    w.sm.step(VS.StepInput(w.t + 1, True, True, True, True, True, True, P.STATE_DISARMED, 0))
     assert sm.state == VS.ARMING
     for i in range(1, 150):                            # the MCU never arms
-        sm.step(w.t + i * 10 * MS, True, True, True, True, True, True, P.STATE_DISARMED, 0)
+        sm.step(VS.StepInput(w.t + i * 10 * MS, True, True, True, True, True, True,
+                            P.STATE_DISARMED, 0))
     assert sm.state == VS.READY and seen[-1][2] == "MCU did not arm"
 
 
@@ -248,7 +250,8 @@ def test_ready_disarms_an_mcu_armed_behind_its_back_once_telemetry_had_time():
     w = World(sm)
     w.tick()
     w.mcu_state = P.STATE_ARMED                        # armed by someone else (or a lagging DISARM)
-    acts = [w.sm.step(w.t + i * 10 * MS, True, True, True, True, True, True, P.STATE_ARMED, 0)
+    acts = [w.sm.step(VS.StepInput(w.t + i * 10 * MS, True, True, True, True, True, True,
+                                   P.STATE_ARMED, 0))
             for i in range(1, 120)]
     n = sum(1 for a in acts if a & VS.ACT_DISARM)
     assert 1 <= n <= 3                                 # re-sent every 0.5 s, not every tick

@@ -2,6 +2,9 @@
 
     cam = open_camera(cfg.camera)           # backend by name, imported only when used; opened
     ts = cam.grab_into(frame)               # newest frame copied into the caller's buffer, or 0
+    ts = cam.read(frame, now)               # the same, under the loop's rules: a failure or
+                                            # frame_timeout_ms without a frame closes it, and it
+                                            # is reopened with backoff (events into cam.events)
     cam.wait_frame(timeout_ns)              # camera pacing: block until a new frame is ready
     cam.close()                             # safe twice
 
@@ -18,6 +21,8 @@ from typing import Callable
 import numpy as np
 
 from firmware.config import CameraConfig
+from firmware.events import (EV_CAMERA_ERROR, EV_CAMERA_LOST, EV_CAMERA_REOPENED, EV_CAMERA_RETRY,
+                             EventRing)
 
 BACKENDS = {
     "v4l2": ("firmware.hal.camera_v4l2", "V4l2Camera"),
@@ -26,6 +31,8 @@ BACKENDS = {
 }
 
 _WAIT_POLL_S = 0.0002
+RETRY_MIN_NS = 100_000_000          # first reopen 100 ms after a loss, doubling up to 2 s
+RETRY_MAX_NS = 2_000_000_000
 
 
 class CameraError(Exception):
@@ -53,6 +60,11 @@ class Camera:
         self.is_open = False
         self.frames = 0            # frames delivered
         self.opens = 0             # successful opens (reopens after a loss count too)
+        self.events = EventRing(16)            # the loop hands in its own ring
+        self.timeout_ns = cfg.frame_timeout_ms * 1_000_000
+        self.last_frame_ns = 0     # frame_timeout_ms counts from here (see restart_timeout)
+        self._retry_ns = 0
+        self._delay_ns = RETRY_MIN_NS
 
     @property
     def label(self) -> str:
@@ -81,6 +93,47 @@ class Camera:
         if ts:
             self.frames += 1
         return ts
+
+    def read(self, frame: np.ndarray, now: int) -> int:
+        """`grab_into` under the loop's rules (call every tick): an error or no frame for
+        frame_timeout_ms closes the camera (CAMERA_ERROR / CAMERA_LOST event), a closed camera is
+        reopened with backoff (CAMERA_RETRY / CAMERA_REOPENED); `is_open` says it delivers."""
+        if not self.is_open:
+            if now >= self._retry_ns:
+                self._reopen(now)
+            return 0
+        try:
+            ts = self.grab_into(frame)
+        except CameraError as exc:
+            self.events.push(EV_CAMERA_ERROR, 0, now, text=str(exc))
+            self._down(now)
+            return 0
+        if ts:
+            self.last_frame_ns = now
+        elif now - self.last_frame_ns > self.timeout_ns:
+            self.events.push(EV_CAMERA_LOST, (now - self.last_frame_ns) // 1_000_000, now)
+            self._down(now)
+        return ts
+
+    def restart_timeout(self, now: int) -> None:
+        """Count frame_timeout_ms from `now` (after a wait that was the loop's, not the camera's)."""
+        self.last_frame_ns = now
+
+    def _down(self, now: int) -> None:
+        self.close()
+        self._delay_ns = RETRY_MIN_NS
+        self._retry_ns = now + self._delay_ns
+
+    def _reopen(self, now: int) -> None:
+        try:
+            self.open()
+        except CameraError as exc:
+            self._delay_ns = min(self._delay_ns * 2, RETRY_MAX_NS)
+            self._retry_ns = now + self._delay_ns
+            self.events.push(EV_CAMERA_RETRY, self._delay_ns // 1_000_000, now, text=str(exc))
+            return
+        self.last_frame_ns = self.now_ns()
+        self.events.push(EV_CAMERA_REOPENED, self.opens, now)
 
     def wait_frame(self, timeout_ns: int) -> bool:
         """Block until a new frame is ready or timeout_ns passed (camera pacing); True if ready."""

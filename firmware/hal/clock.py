@@ -6,8 +6,10 @@ same code runs paced by the kernel's monotonic clock or by the simulator's virtu
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
-from firmware.hal.sim_shm import SimBridge
+if TYPE_CHECKING:                   # the simulator's bridge is imported only where it is used
+    from firmware.hal.sim_shm import SimBridge
 
 
 class Clock:
@@ -56,7 +58,7 @@ class SimClock(Clock):
     name = "sim"
     virtual = True
 
-    def __init__(self, bridge: SimBridge) -> None:
+    def __init__(self, bridge: "SimBridge") -> None:
         self.bridge = bridge
 
     def now_ns(self) -> int:
@@ -66,7 +68,7 @@ class SimClock(Clock):
         return None
 
 
-def open_clock(name: str, bridge: SimBridge | None = None, spin_us: int = 200) -> Clock:
+def open_clock(name: str, bridge: "SimBridge | None" = None, spin_us: int = 200) -> Clock:
     """The clock named by `[loop] clock`; `sim` needs the bridge the sim camera attached to."""
     if name == "monotonic":
         return MonotonicClock(spin_us)

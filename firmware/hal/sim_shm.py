@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware.hal.pacer import PacerError
+
 MAGIC = 0x314D4853_534E4941      # "AINSSHM1" little-endian
 HEADER_WORDS = 16
 HEADER_BYTES = HEADER_WORDS * 8
@@ -60,7 +62,7 @@ F_LOOP_CLOSED = 4   # the loop detached
 _POLL_S = 0.0002    # spin+sleep granularity of the blocking waits
 
 
-class SimBridgeError(Exception):
+class SimBridgeError(PacerError):
     """The bridge is missing, malformed, or the peer died / timed out; the message names the path."""
 
 
