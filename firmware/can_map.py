@@ -32,7 +32,7 @@ TEL_SAFETY = 0x1A
 HEARTBEAT_MS = 100
 
 # computer -> MCU: msg number = UART type, DLC = 2 (seq) + the UART payload size
-CMD_DLC = {t: 2 + P._SIZE_BY_TYPE[t] for t in (
+CMD_DLC = {t: 2 + P.SIZE_BY_TYPE[t] for t in (
     P.SETPOINT, P.ARM, P.DISARM, P.ESTOP, P.CLEAR_FAULTS, P.PARAM_SET, P.PARAM_GET,
     P.HELLO_REQUEST, P.ENTER_BOOTLOADER)}
 
@@ -76,7 +76,7 @@ def encode_mcu(node: int, msg_type: int, seq: int, payload) -> list[tuple[int, b
     """MCU -> computer frames of one message (what mcu/can_map.c sends; tests and fakes)."""
     p = bytes(payload)
     s = _U16.pack(seq)
-    if len(p) != P._SIZE_BY_TYPE[msg_type]:
+    if len(p) != P.SIZE_BY_TYPE[msg_type]:
         raise ValueError("payload length %d wrong for type 0x%02X" % (len(p), msg_type))
     if msg_type == P.HELLO:
         return [(can_id(node, HELLO), s + p[0:4] + p[8:10]), (can_id(node, HELLO_BUILD), s + p[4:8])]
@@ -112,7 +112,7 @@ class Heartbeat:
 
     def __repr__(self) -> str:
         return "Heartbeat(v%d %s faults=0x%04X tec=%d rec=%d bus_off=%d)" % (
-            self.protocol_version, P.STATE_NAMES.get(self.state, self.state), self.faults,
+            self.protocol_version, P.MCU_STATE_NAMES.get(self.state, self.state), self.faults,
             self.tec, self.rec, self.bus_off_count)
 
 
@@ -143,14 +143,14 @@ class Assembler:
         self.ignored = 0
         self.heartbeat = Heartbeat()
         self.heartbeats = 0
-        self._tel = bytearray(P._SIZE_BY_TYPE[P.TELEMETRY])
+        self._tel = bytearray(P.SIZE_BY_TYPE[P.TELEMETRY])
         self._tel_mv = memoryview(self._tel)
-        self._hello = bytearray(P._SIZE_BY_TYPE[P.HELLO])
+        self._hello = bytearray(P.SIZE_BY_TYPE[P.HELLO])
         self._hello_mv = memoryview(self._hello)
         self._pl = bytearray(8)
         self._pl_mv = memoryview(self._pl)
-        self._ack_mv = self._pl_mv[:P._SIZE_BY_TYPE[P.PARAM_ACK]]
-        self._fault_mv = self._pl_mv[:P._SIZE_BY_TYPE[P.FAULT]]
+        self._ack_mv = self._pl_mv[:P.SIZE_BY_TYPE[P.PARAM_ACK]]
+        self._fault_mv = self._pl_mv[:P.SIZE_BY_TYPE[P.FAULT]]
         self.reset()
 
     def reset(self) -> None:

@@ -182,7 +182,7 @@ def _watch(cam, link, cfg: Config, seconds: float, rep: Report) -> None:
         if n == 0:
             rep.fail("telemetry", f"no TELEMETRY from the MCU in {elapsed:.1f} s after its HELLO")
         else:
-            rep.ok("telemetry", f"{n / elapsed:.1f} Hz, state {P.STATE_NAMES.get(t.state, t.state)}, "
+            rep.ok("telemetry", f"{n / elapsed:.1f} Hz, state {P.MCU_STATE_NAMES.get(t.state, t.state)}, "
                                 f"faults {P.fault_names(t.faults) if t.faults else 'none'}, battery {t.battery_mv / 1000:.2f} V, "
                                 f"uptime {t.uptime_ms / 1000:.1f} s")
         c = link.counters

@@ -43,7 +43,7 @@ void params_reset(void);
 float params_get(uint8_t id);
 /* True if id names a parameter. */
 bool params_known(uint8_t id);
-/* The table row of a parameter (false for an unknown id); tests compare it with firmware/protocol.py. */
+/* The table row of a parameter (false for an unknown id); tests compare it with firmware/protocol/params.py. */
 bool params_info(uint8_t id, float *def, float *lo, float *hi, bool *integer, bool *while_armed);
 /* Validate and store; returns a PARAM_* status. armed: the outputs are live (ARMED or STOPPING),
  * so parameters not settable while armed are refused unless the value stays the same. */

@@ -71,11 +71,11 @@ def test_mcu_messages_map_the_same_in_c_and_python(lib, msg_type):
     for _ in range(50):
         node = rnd.randint(1, 15)
         seq = rnd.randint(0, 0xFFFF)
-        payload = bytes(rnd.randrange(256) for _ in range(P._SIZE_BY_TYPE[msg_type]))
+        payload = bytes(rnd.randrange(256) for _ in range(P.SIZE_BY_TYPE[msg_type]))
         frames = c_encode(lib, node, msg_type, seq, payload)
         assert frames == M.encode_mcu(node, msg_type, seq, payload)
         assert all(len(d) == M.RX_DLC[i & 0x1F] and i >> 5 == node for i, d in frames)
-    assert c_encode(lib, 1, msg_type, 0, bytes(P._SIZE_BY_TYPE[msg_type] + 1)) == []   # bad length
+    assert c_encode(lib, 1, msg_type, 0, bytes(P.SIZE_BY_TYPE[msg_type] + 1)) == []   # bad length
 
 
 def test_documented_example_and_id_range(lib):
@@ -88,7 +88,7 @@ def test_documented_example_and_id_range(lib):
 @pytest.mark.parametrize("msg_type", sorted(M.CMD_DLC))
 def test_commands_decode_in_c_as_python_encodes_them(lib, msg_type):
     rnd = random.Random(msg_type)
-    payload = bytes(rnd.randrange(256) for _ in range(P._SIZE_BY_TYPE[msg_type]))
+    payload = bytes(rnd.randrange(256) for _ in range(P.SIZE_BY_TYPE[msg_type]))
     arb, data = M.encode_cmd(3, msg_type, 0xBEEF, payload)
     f = FrameT()
     assert lib.can_map_decode(3, arb, data, len(data), ctypes.byref(f)) == 0           # OK

@@ -2,7 +2,7 @@
 
 The core is compiled with the test board (mcu/board/testlib.c) into a shared library: a virtual
 clock, fake encoders and battery, captured UART output. Frames are built and read with the Python
-codec (firmware/protocol.py), so both implementations meet here too.
+codec (firmware/protocol/), so both implementations meet here too.
 """
 from __future__ import annotations
 
@@ -710,7 +710,7 @@ def test_servo_end_stops_cannot_cross(core):
 
 
 def test_param_table_matches_python():
-    # firmware/protocol.py PARAMS is a mirror of mcu/params.c: every row, every column
+    # firmware/protocol/params.py PARAMS is a mirror of mcu/params.c: every row, every column
     c = Core()
     lib = c.lib
     f, b = ctypes.c_float, ctypes.c_bool

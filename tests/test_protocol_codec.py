@@ -1,4 +1,4 @@
-"""firmware/protocol.py: COBS, CRC, frame encoding, streaming decoder, typed records, parameters."""
+"""firmware/protocol/: COBS, CRC, frame encoding, streaming decoder, typed records, parameters."""
 from __future__ import annotations
 
 import gc

@@ -1,4 +1,4 @@
-"""firmware/protocol.py against the shared vectors in tests/vectors/frames.txt (the C suite reads them too)."""
+"""firmware/protocol/ against the shared vectors in tests/vectors/frames.txt (the C suite reads them too)."""
 from __future__ import annotations
 
 import subprocess

@@ -228,7 +228,7 @@ class Link:
         return self._handled
 
     def _on_message(self, msg_type: int, seq: int, payload: memoryview) -> None:
-        if P._SIZE_BY_TYPE[msg_type] != len(payload):   # the serial decoder checked; CAN may not
+        if P.SIZE_BY_TYPE[msg_type] != len(payload):   # the serial decoder checked; CAN may not
             self.counters.rx_errors += 1
             return
         self.counters.rx_frames += 1
@@ -272,7 +272,7 @@ class Link:
     def send_setpoint(self, speed_mm_s: int, curvature_per_km: int) -> int:
         """Send one SETPOINT (allocation-free); its seq, or -1 while disconnected."""
         try:
-            P._SETPOINT.pack_into(self._sp, 0, speed_mm_s, curvature_per_km)
+            P.SETPOINT_STRUCT.pack_into(self._sp, 0, speed_mm_s, curvature_per_km)
         except struct.error as exc:
             raise LinkError("setpoint out of int16 range: speed %r mm/s, curvature %r 1/km"
                             % (speed_mm_s, curvature_per_km)) from exc
@@ -293,20 +293,16 @@ class Link:
     def hello_request(self) -> int:
         return self._tx(P.HELLO_REQUEST, _EMPTY)
 
-    def enter_bootloader(self, magic: int = P.BOOTLOADER_MAGIC) -> int:
-        P._MAGIC.pack_into(self._pl, 0, magic)
-        return self._tx(P.ENTER_BOOTLOADER, self._pl_mv[:4])
-
     def param_set(self, pid: int, value: float) -> int:
         try:
-            P._PARAM_SET.pack_into(self._pl, 0, pid, value)
+            P.PARAM_SET_STRUCT.pack_into(self._pl, 0, pid, value)
         except (struct.error, OverflowError) as exc:
             raise LinkError("PARAM_SET %s = %r: not an u8 id and f32 value" % (pid, value)) from exc
         return self._tx(P.PARAM_SET, self._pl_mv[:5])
 
     def param_get(self, pid: int) -> int:
         try:
-            P._PARAM_GET.pack_into(self._pl, 0, pid)
+            P.PARAM_GET_STRUCT.pack_into(self._pl, 0, pid)
         except struct.error as exc:
             raise LinkError("PARAM_GET %r: not an u8 id" % (pid,)) from exc
         return self._tx(P.PARAM_GET, self._pl_mv[:1])

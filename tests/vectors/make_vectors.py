@@ -2,7 +2,7 @@
 
 Run `.venv/bin/python tests/vectors/make_vectors.py` (writes the file) or with `--check` (exit 1 when
 the checked-in file differs). The frames are built and judged here by a deliberately naive reference
-implementation of docs/protocol.md (lists of ints, no buffers), independent of firmware/protocol.py,
+implementation of docs/protocol.md (lists of ints, no buffers), independent of firmware/protocol/,
 so the vectors test that module instead of echoing it.
 
 Line format: `<verdict> <type> <seq> <payload_hex> <wire_hex>`; `-` for type/seq/payload when the
