@@ -17,8 +17,8 @@ CC        ?= gcc
 CLANG     ?= clang
 CROSS     ?= arm-none-eabi-
 WARN      := -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes -Wmissing-prototypes -std=c11
-CORE      := motor_ctrl.c protocol.c control.c params.c can_map.c
-HDRS      := motor_ctrl.h protocol.h control.h params.h hal.h can_map.h board/host_slcan.h
+CORE      := motor_ctrl.c protocol.c cobs.c control.c params.c can_map.c
+HDRS      := motor_ctrl.h protocol.h cobs.h control.h params.h hal.h can_map.h board/host_slcan.h board/plant.h
 B         := build
 
 id_of = $(shell (echo $(2); cat $(1)) | sha256sum | cut -c1-8)
@@ -66,13 +66,13 @@ $(B)/lib-asan/libmc_core.so: $(CORE) board/testlib.c $(HOST_SRC) $(HDRS) Makefil
 	@mkdir -p $(@D)
 	$(CC) $(WARN) -Wno-missing-prototypes $(ASAN_FLAGS) -fPIC -shared -DBUILD_ID=0x$(HOST_ID)u -o $@ $(CORE) board/testlib.c -lm
 
-$(B)/tools/frametool: tests/frametool.c protocol.c protocol.h Makefile
+$(B)/tools/frametool: tests/frametool.c protocol.c protocol.h cobs.c cobs.h Makefile
 	@mkdir -p $(@D)
-	$(CC) $(WARN) -O2 -o $@ tests/frametool.c protocol.c
+	$(CC) $(WARN) -O2 -o $@ tests/frametool.c protocol.c cobs.c
 
-$(B)/tools/frametool-asan: tests/frametool.c protocol.c protocol.h Makefile
+$(B)/tools/frametool-asan: tests/frametool.c protocol.c protocol.h cobs.c cobs.h Makefile
 	@mkdir -p $(@D)
-	$(CC) $(WARN) $(ASAN_FLAGS) -o $@ tests/frametool.c protocol.c
+	$(CC) $(WARN) $(ASAN_FLAGS) -o $@ tests/frametool.c protocol.c cobs.c
 
 $(B)/fuzz/fuzz_frames: fuzz/fuzz_frames.c $(CORE) board/testlib.c $(HDRS) Makefile
 	@mkdir -p $(@D)

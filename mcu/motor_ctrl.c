@@ -166,14 +166,27 @@ static void send_fault(uint16_t bit)
 
 /* ---- outputs and states ------------------------------------------------------------------- */
 
-static void outputs_zero(void)
+/* Forget the wheel-speed targets and the PI integrators (a wheel standing still on purpose). */
+static void wheels_reset(void)
 {
-    mc.v_cmd = 0.0f;
-    mc.target_v = 0.0f;
     mc.wheel_tgt[0] = 0.0f;
     mc.wheel_tgt[1] = 0.0f;
     mc.pi[0].integ = 0.0f;
     mc.pi[1].integ = 0.0f;
+}
+
+/* The control state every drive starts from (ARM) and every stop ends in: no target, no ramp. */
+static void control_reset(void)
+{
+    mc.target_v = 0.0f;
+    mc.target_kappa = 0.0f;
+    mc.v_cmd = 0.0f;
+    wheels_reset();
+}
+
+static void outputs_zero(void)
+{
+    control_reset();
     mc.out_a = 0;
     mc.out_b = 0;
     hal_outputs_write(0, 0);
@@ -238,13 +251,7 @@ static void do_arm(void)
     hal_outputs_config(mc.drive);
     mc.seq_valid = false;
     mc.last_feed_ms = mc.now_ms;
-    mc.target_v = 0.0f;
-    mc.target_kappa = 0.0f;
-    mc.v_cmd = 0.0f;
-    mc.wheel_tgt[0] = 0.0f;
-    mc.wheel_tgt[1] = 0.0f;
-    mc.pi[0].integ = 0.0f;
-    mc.pi[1].integ = 0.0f;
+    control_reset();
 }
 
 static void do_disarm(void)
@@ -377,14 +384,12 @@ static void drive_outputs(bool driving, float decel)
         outputs_zero();
         return;
     }
-    float tpm = params_get(P_TICKS_PER_M);
     float db = params_get(P_DEADBAND_PERMILLE);
     if (mc.drive == DRIVE_ACKERMANN) {
         float steer = ctl_steer_deg(mc.target_kappa, params_get(P_WHEEL_BASE_MM), params_get(P_MAX_STEER_DEG));
         mc.out_a = ctl_servo_us(steer, params_get(P_MAX_STEER_DEG), params_get(P_SERVO_MIN_US),
                                 params_get(P_SERVO_MAX_US), params_get(P_SERVO_TRIM_US));
         mc.out_b = ctl_esc_us(mc.v_cmd, params_get(P_MAX_SPEED_MM_S), db);
-        (void)tpm;
     } else {
         float tl;
         float tr;
@@ -407,11 +412,7 @@ static void drive_outputs(bool driving, float decel)
         float ki = params_get(P_WHEEL_KI);
         float limit = CTL_DUTY_MAX - db;
         if (mc.v_cmd == 0.0f) {
-            /* Standing still on purpose: no creeping through the dead-band. */
-            mc.pi[0].integ = 0.0f;
-            mc.pi[1].integ = 0.0f;
-            mc.wheel_tgt[0] = 0.0f;
-            mc.wheel_tgt[1] = 0.0f;
+            wheels_reset(); /* standing still on purpose: no creeping through the dead-band */
             mc.out_a = 0;
             mc.out_b = 0;
         } else {

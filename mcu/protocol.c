@@ -3,6 +3,11 @@
 
 #include <string.h>
 
+#include "cobs.h"
+
+/* the receive buffer holds the largest valid encoded frame */
+_Static_assert(PROTO_MAX_ENCODED >= COBS_ENCODE_MAX(PROTO_MAX_CONTENT), "PROTO_MAX_ENCODED too small");
+
 /* CRC-16/CCITT-FALSE table (poly 0x1021, MSB first); 512 bytes of flash buys byte-at-a-time speed. */
 static const uint16_t crc_table[256] = {
     0x0000, 0x1021, 0x2042, 0x3063, 0x4084, 0x50A5, 0x60C6, 0x70E7,
@@ -73,55 +78,17 @@ void proto_decoder_reset(proto_decoder_t *d)
     d->overflow = false;
 }
 
-/* COBS-decode src[0..n) into dst (capacity cap). Returns the decoded length, -1 on malformed COBS,
- * -2 when the result would not fit. Never writes past cap. */
-static int cobs_decode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap)
-{
-    /* Every code byte's bounds first: malformed COBS is the verdict before "too long" (the check
-     * order of docs/protocol.md), even when an earlier block already fills the buffer. */
-    for (size_t i = 0; i < n; i += src[i]) {
-        if (src[i] == 0u || src[i] > n - i) {
-            return -1;
-        }
-    }
-    size_t in = 0;
-    size_t out = 0;
-    while (in < n) {
-        uint8_t code = src[in++];
-        if (code == 0u) {
-            return -1;
-        }
-        size_t run = (size_t)code - 1u;
-        if (run > n - in) {
-            return -1;
-        }
-        if (run > cap - out) {
-            return -2;
-        }
-        memcpy(&dst[out], &src[in], run);
-        out += run;
-        in += run;
-        if (code != 0xFFu && in < n) {
-            if (out >= cap) {
-                return -2;
-            }
-            dst[out++] = 0u;
-        }
-    }
-    return (int)out;
-}
-
 static proto_verdict_t finish_frame(proto_decoder_t *d, proto_frame_t *frame)
 {
     uint8_t content[PROTO_MAX_CONTENT];
-    int n = cobs_decode(d->buf, d->n, content, sizeof content);
-    if (n == -1) {
+    cobs_result_t r = cobs_decode(content, sizeof content, d->buf, d->n);
+    if (r.status & COBS_MALFORMED) {
         return PROTO_COBS;
     }
-    if (n < (int)PROTO_MIN_CONTENT || n > (int)PROTO_MAX_CONTENT) {
+    if (r.status != COBS_OK || r.len < PROTO_MIN_CONTENT || r.len > PROTO_MAX_CONTENT) {
         return PROTO_LENGTH;
     }
-    size_t body = (size_t)n - 2u;
+    size_t body = r.len - 2u;
     uint16_t crc = proto_get_u16(&content[body]);
     if (proto_crc16(0xFFFFu, content, body) != crc) {
         return PROTO_CRC;
@@ -178,28 +145,10 @@ size_t proto_build(uint8_t *wire, size_t cap, uint8_t type, uint16_t seq,
     }
     size_t body = PROTO_HEADER + len;
     proto_put_u16(&content[body], proto_crc16(0xFFFFu, content, body));
-    size_t n = body + 2u;
-
-    /* COBS encode: code byte at the start of each run of non-zero bytes (max 254). */
-    size_t out = 1;
-    size_t code_at = 0;
-    uint8_t code = 1;
-    for (size_t i = 0; i < n; i++) {
-        if (content[i] == 0u) {
-            wire[code_at] = code;
-            code_at = out++;
-            code = 1;
-        } else {
-            wire[out++] = content[i];
-            code++;
-            if (code == 0xFFu) {
-                wire[code_at] = code;
-                code_at = out++;
-                code = 1;
-            }
-        }
+    cobs_result_t r = cobs_encode(wire, cap - 1u, content, body + 2u);
+    if (r.status != COBS_OK) {
+        return 0;
     }
-    wire[code_at] = code;
-    wire[out++] = 0u;
-    return out;
+    wire[r.len] = 0u;
+    return r.len + 1u;
 }

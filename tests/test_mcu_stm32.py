@@ -77,8 +77,8 @@ def test_build_id_is_in_the_image(image):
 
 
 def test_portable_core_has_no_registers_or_vendor_headers():
-    core = ["motor_ctrl.c", "protocol.c", "control.c", "params.c", "motor_ctrl.h", "protocol.h",
-            "control.h", "params.h", "hal.h"]
+    core = ["motor_ctrl.c", "protocol.c", "cobs.c", "control.c", "params.c", "motor_ctrl.h",
+            "protocol.h", "cobs.h", "control.h", "params.h", "hal.h"]
     for name in core:
         src = (MCU_DIR / name).read_text()
         assert "stm32f405_regs" not in src and "REG(" not in src, name

@@ -32,11 +32,8 @@
 #include "../params.h"
 #include "../protocol.h"
 #include "host_slcan.h"
+#include "plant.h"
 
-#define PLANT_IN_LEN  32u
-#define PLANT_OUT_LEN 24u
-#define PLANT_STEP    1u
-#define PLANT_OUTPUTS 2u
 #define RX_RING  16384u
 #define TX_QUEUE 4096u   /* like a UART: what nobody reads is soon lost, not kept for later */
 #define LOCKSTEP_RX_WAIT_MS 2000
@@ -322,37 +319,15 @@ static int listen_unix(const char *path)
     return fd;
 }
 
-static void put_u16(uint8_t *p, uint16_t v) { p[0] = (uint8_t)v; p[1] = (uint8_t)(v >> 8); }
-
-static void put_u64(uint8_t *p, uint64_t v)
-{
-    for (int i = 0; i < 8; i++) {
-        p[i] = (uint8_t)(v >> (8 * i));
-    }
-}
-
-static uint64_t get_u64(const uint8_t *p)
-{
-    uint64_t v = 0;
-    for (int i = 7; i >= 0; i--) {
-        v = (v << 8) | p[i];
-    }
-    return v;
-}
-
 static void send_plant_out(void)
 {
     if (h.plant_fd < 0) {
         return;
     }
     uint8_t p[PLANT_OUT_LEN];
-    memset(p, 0, sizeof p);
-    p[0] = PLANT_OUTPUTS;
-    p[1] = mc_state();
-    put_u16(&p[2], mc_faults());
-    put_u16(&p[4], (uint16_t)h.out_a);
-    put_u16(&p[6], (uint16_t)h.out_b);
-    put_u64(&p[16], h.out_time_us);
+    plant_out_t rec = {.state = mc_state(), .faults = mc_faults(), .out_a = h.out_a, .out_b = h.out_b,
+                       .time_us = h.out_time_us};
+    plant_out_pack(p, &rec);
     if (h.clock == MODE_LOCKSTEP) {
         size_t off = 0;
         while (off < sizeof p) {
@@ -370,14 +345,17 @@ static void send_plant_out(void)
     }
 }
 
-static void apply_plant_in(const uint8_t *p)
+/* Take a PLANT_IN record's counts and battery voltage; returns the record for its times. */
+static plant_in_t apply_plant_in(const uint8_t *p)
 {
-    if (p[0] != PLANT_STEP) {
-        return;
+    plant_in_t rec;
+    plant_in_parse(p, &rec);
+    if (rec.kind == PLANT_KIND_STEP) {
+        h.enc_a = rec.enc_a;
+        h.enc_b = rec.enc_b;
+        h.battery_mv = rec.battery_mv;
     }
-    h.enc_a = (int32_t)proto_get_u32(&p[4]);
-    h.enc_b = (int32_t)proto_get_u32(&p[8]);
-    h.battery_mv = proto_get_u16(&p[12]);
+    return rec;
 }
 
 static void shutdown_and_exit(int code)
@@ -442,9 +420,9 @@ static void run_lockstep(void)
             }
             got += (size_t)r;
         }
-        apply_plant_in(h.plant_in);
-        uint64_t target = get_u64(&h.plant_in[16]);
-        uint32_t want_rx = proto_get_u32(&h.plant_in[24]);
+        plant_in_t rec = apply_plant_in(h.plant_in);
+        uint64_t target = rec.time_us;
+        uint32_t want_rx = rec.link_rx_total;
 
         if (h.uart_listen_fd >= 0 && h.uart_fd < 0) {
             uart_accept();              /* TCP UART: take a waiting client (non-blocking) */
@@ -502,7 +480,7 @@ static void plant_read_realtime(void)
         }
         h.plant_in_len += (size_t)r;
         if (h.plant_in_len == PLANT_IN_LEN) {
-            apply_plant_in(h.plant_in);
+            (void)apply_plant_in(h.plant_in);
             h.plant_in_len = 0;
         }
     }

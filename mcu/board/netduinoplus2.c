@@ -29,10 +29,12 @@
 #include <stdint.h>
 #include <string.h>
 
+#include "../cobs.h"
 #include "../hal.h"
 #include "../motor_ctrl.h"
 #include "../protocol.h"
 #include "netduinoplus2.h"
+#include "plant.h"
 #include "stm32f405_regs.h"
 
 #define USART2_BASE     0x40004400u
@@ -41,12 +43,8 @@
 #define PLANT_BAUD      115200u     /* QEMU ignores the rate; set as on a real chip */
 #define TIM_CLK_HZ      1000000000u /* QEMU 7.2 clocks its STM32 timers at 1 GHz (the model's default) */
 
-#define PLANT_IN_LEN    32u
-#define PLANT_OUT_LEN   24u
-#define PLANT_STEP      1u
-#define PLANT_OUTPUTS   2u
-#define PLANT_IN_ENC    (PLANT_IN_LEN + 2u + 1u)    /* COBS of record + crc: one code byte per <254 */
-#define PLANT_OUT_WIRE  (PLANT_OUT_LEN + 2u + 1u + 1u)
+#define PLANT_IN_ENC    COBS_ENCODE_MAX(PLANT_IN_LEN + 2u)   /* COBS of record + crc */
+#define PLANT_OUT_WIRE  COBS_WIRE_MAX(PLANT_OUT_LEN + 2u)    /* ... and the 0x00 */
 #define PLANT_RX_SIZE   256u                         /* power of two: index mask */
 
 void USART2_IRQHandler(void);
@@ -166,69 +164,28 @@ void qemu_plant_init(void)
     NVIC_ISER(IRQ_USART2 / 32u) = 1u << (IRQ_USART2 % 32u);
 }
 
-/* COBS-decode src[0..n) into dst (cap bytes); returns the decoded length or -1 if malformed. */
-static int cobs_decode(const uint8_t *src, size_t n, uint8_t *dst, size_t cap)
-{
-    size_t i = 0;
-    size_t o = 0;
-    while (i < n) {
-        uint8_t code = src[i++];
-        if (code == 0u || i + code - 1u > n) {
-            return -1;
-        }
-        for (uint8_t k = 1u; k < code; k++) {
-            if (o >= cap) {
-                return -1;
-            }
-            dst[o++] = src[i++];
-        }
-        if (code != 0xFFu && i < n) {
-            if (o >= cap) {
-                return -1;
-            }
-            dst[o++] = 0u;
-        }
-    }
-    return (int)o;
-}
-
-/* COBS-encode src[0..n) (n < 254) into dst, then the 0x00 delimiter; returns the wire length. */
-static size_t cobs_encode(const uint8_t *src, size_t n, uint8_t *dst)
-{
-    size_t code_at = 0;
-    size_t o = 1;
-    uint8_t code = 1u;
-    for (size_t i = 0; i < n; i++) {
-        if (src[i] == 0u) {
-            dst[code_at] = code;
-            code_at = o++;
-            code = 1u;
-        } else {
-            dst[o++] = src[i];
-            code++;
-        }
-    }
-    dst[code_at] = code;
-    dst[o++] = 0u;
-    return o;
-}
-
 static void frame_done(void)
 {
-    uint8_t rec[PLANT_IN_LEN + 2u];
-    int len = pl.overflow ? -1 : cobs_decode(pl.enc, pl.n, rec, sizeof rec);
+    uint8_t raw[PLANT_IN_LEN + 2u];
+    cobs_result_t r = {0u, COBS_MALFORMED};
+    if (!pl.overflow) {
+        r = cobs_decode(raw, sizeof raw, pl.enc, pl.n);
+    }
     pl.n = 0;
     pl.overflow = false;
-    if (len != (int)sizeof rec || proto_crc16(0xFFFFu, rec, PLANT_IN_LEN) != proto_get_u16(&rec[PLANT_IN_LEN])
-        || rec[0] != PLANT_STEP) {
+    if (r.status != COBS_OK || r.len != sizeof raw
+        || proto_crc16(0xFFFFu, raw, PLANT_IN_LEN) != proto_get_u16(&raw[PLANT_IN_LEN])
+        || raw[PLANT_IN_KIND] != PLANT_KIND_STEP) {
         pl.bad++;
         return;
     }
-    int32_t a = (int32_t)proto_get_u32(&rec[4]);
-    int32_t b = (int32_t)proto_get_u32(&rec[8]);
-    uint64_t t = (uint64_t)proto_get_u32(&rec[16]) | ((uint64_t)proto_get_u32(&rec[20]) << 32);
+    plant_in_t rec;
+    plant_in_parse(raw, &rec);
+    int32_t a = rec.enc_a;
+    int32_t b = rec.enc_b;
+    uint64_t t = rec.time_us;
     pl.frames_in++;
-    clock_hold_ms = proto_get_u32(&rec[28]);
+    clock_hold_ms = rec.hold_ms;
     pl.last_in_ms = hal_millis();
     if (pl.seen && t != 0u && t == pl.t_sim_us) {
         return; /* a keepalive repeat of the last record: nothing new to learn from it */
@@ -252,7 +209,7 @@ static void frame_done(void)
     }
     pl.enc_a = a;
     pl.enc_b = b;
-    pl.battery_mv = proto_get_u16(&rec[12]);
+    pl.battery_mv = rec.battery_mv;
     pl.seen = true;
     pl.lost = false;
 }
@@ -289,18 +246,15 @@ void qemu_plant_outputs(int16_t out_a, int16_t out_b)
 
 void qemu_plant_send(void)
 {
-    uint8_t rec[PLANT_OUT_LEN + 2u];
+    uint8_t raw[PLANT_OUT_LEN + 2u];
     uint8_t wire[PLANT_OUT_WIRE];
-    memset(rec, 0, sizeof rec);
-    rec[0] = PLANT_OUTPUTS;
-    rec[1] = mc_state();
-    proto_put_u16(&rec[2], mc_faults());
-    proto_put_u16(&rec[4], (uint16_t)pl.out_a);
-    proto_put_u16(&rec[6], (uint16_t)pl.out_b);
-    proto_put_u32(&rec[16], (uint32_t)pl.out_time_us);
-    proto_put_u32(&rec[20], (uint32_t)(pl.out_time_us >> 32));
-    proto_put_u16(&rec[PLANT_OUT_LEN], proto_crc16(0xFFFFu, rec, PLANT_OUT_LEN));
-    size_t n = cobs_encode(rec, sizeof rec, wire);
+    plant_out_t rec = {.state = mc_state(), .faults = mc_faults(), .out_a = pl.out_a, .out_b = pl.out_b,
+                       .time_us = pl.out_time_us};
+    plant_out_pack(raw, &rec);
+    proto_put_u16(&raw[PLANT_OUT_LEN], proto_crc16(0xFFFFu, raw, PLANT_OUT_LEN));
+    cobs_result_t r = cobs_encode(wire, sizeof wire - 1u, raw, sizeof raw);
+    wire[r.len] = 0u;
+    size_t n = r.len + 1u;
     for (size_t i = 0; i < n; i++) {
         USART_DR(USART2_BASE) = wire[i]; /* QEMU: sent at once, TXE always set */
     }
