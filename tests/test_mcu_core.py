@@ -160,6 +160,21 @@ def test_boots_disarmed_and_says_hello(core):
     assert [f[0] for f in core.frames()].count(P.HELLO) == 1
 
 
+def test_param_ack_echoes_the_request_seq_and_uses_no_mcu_seq(core):
+    """docs/protocol.md: HELLO, TELEMETRY and FAULT share one counter; PARAM_ACK does not advance it."""
+    core.run(25)
+    core.send(P.PARAM_GET, P.param_get_payload(P.P_ACCEL), seq=40000)
+    core.send(P.PARAM_SET, P.param_set_payload(P.P_ACCEL, 2500.0), seq=40001)
+    core.run(1)
+    core.send(P.ESTOP)
+    core.run(45)
+    frames = [f for f in core.frames() if f[0] in (P.TELEMETRY, P.PARAM_ACK, P.FAULT, P.HELLO)]
+    acks = [f[1] for f in frames if f[0] == P.PARAM_ACK]
+    own = [f[1] for f in frames if f[0] != P.PARAM_ACK]
+    assert acks == [40000, 40001]
+    assert len(own) >= 3 and own == list(range(own[0], own[0] + len(own)))
+
+
 def test_setpoints_while_disarmed_do_nothing(core):
     for i in range(5):
         core.setpoint(800)
@@ -449,6 +464,31 @@ def test_failsafe_ramp_after_timeout(core):
     assert ticks == math.ceil(1194 / 6)            # 6000 mm/s^2 failsafe decel
     assert core.outputs() == (0, 0) and core.v_cmd == 0.0
     assert core.lib.tb_time_us() // 1000 - t_last == 1 + 250 + ticks
+
+
+def test_state_table_rows_the_doc_spells_out(core):
+    """docs/protocol.md "MCU states": the watchdog runs from ARM without any setpoint; DISARM is
+    ignored during the failsafe ramp; undervoltage while DISARMED goes to FAULT."""
+    core.arm()
+    assert first_tick_in(core, ST_FAULT, 300) == 250   # ARM alone: tripped cmd_timeout_ms later
+    assert core.faults == P.FAULT_COMMAND_TIMEOUT
+    core.send(P.CLEAR_FAULTS)
+    core.arm()
+    for _ in range(30):
+        core.setpoint(1200)
+        core.run(10)
+    first_tick_in(core, ST_STOPPING, 300)              # no more setpoints: the failsafe ramp
+    core.send(P.DISARM)
+    core.run(1)
+    assert core.state == ST_STOPPING
+    first_tick_in(core, ST_FAULT, 400)                 # it still ends in FAULT, not DISARMED
+    core.send(P.CLEAR_FAULTS)
+    core.run(1)
+    assert core.state == ST_DISARMED
+    core.param(P.P_UNDERVOLTAGE_MV, 11000)
+    core.lib.tb_set_battery(10000)
+    first_tick_in(core, ST_FAULT, 1000)
+    assert core.faults == P.FAULT_UNDERVOLTAGE and core.outputs() == (0, 0)
 
 
 def test_ramp_function():

@@ -140,6 +140,25 @@ def test_random_corruption_never_crashes_and_resyncs():
             P.SETPOINT, 7, struct.pack("<hh", 100, 200))
 
 
+def test_a_lost_delimiter_costs_the_next_frame_too():
+    """docs/protocol.md: a frame whose 0x00 is lost merges with the next one; both are lost (one
+    count) and the frame after that decodes again."""
+    dec = P.Decoder()
+    a, b, c = (P.frame_bytes(P.SETPOINT, s, struct.pack("<hh", s, 0)) for s in (1, 2, 3))
+    got = list(dec.feed(a[:-1] + b + c))
+    assert [f.seq for f in got] == [3]
+    assert dec.errors == 1
+
+
+def test_doc_states_the_cobs_worst_case_the_code_uses():
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    assert "n + max(1, ⌈n/254⌉)" in doc and "1 + ⌈n/254⌉" not in doc
+    for n in (0, 1, 10, 70, 253, 254, 255, 508):
+        assert P.cobs_max_encoded(n) == n + max(1, math.ceil(n / 254))
+    assert len(P.cobs_encode(bytes(range(1, 11)))) == 11      # the doc's 10 -> 11 example
+
+
 def test_decoder_counts_each_verdict():
     dec = P.Decoder()
     sp = P.frame_bytes(P.SETPOINT, 1, bytes(4))
