@@ -1,5 +1,6 @@
-/* Computer <-> MCU wire protocol, version 1 (docs/protocol.md): COBS framing, CRC-16/CCITT-FALSE,
- * message types and payload sizes. No allocation: every buffer is caller-owned, sized by the macros. */
+/* Computer <-> MCU wire protocol, version 1 (docs/protocol.md): COBS framing (cobs.h),
+ * CRC-16/CCITT-FALSE, message types and payload sizes. No allocation: every buffer is caller-owned,
+ * sized by the macros. */
 #ifndef AINS_PROTOCOL_H
 #define AINS_PROTOCOL_H
 
