@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from firmware import vehicle_state as VS
-from firmware.protocol import ACK_NAMES, BOARD_NAMES, FAULT_NAMES, PROTOCOL_VERSION, param_name
-from firmware.protocol import STATE_NAMES as MCU_STATE_NAMES
+from firmware.protocol import (ACK_NAMES, BOARD_NAMES, FAULT_NAMES, MCU_STATE_NAMES,
+                               PROTOCOL_VERSION, param_name)
 
 
 class EventRing:
@@ -70,8 +70,8 @@ class EventContext:
     mission: Any = None             # firmware.mission.MissionRunner or None (its step list)
 
 
-def fault_names(faults: int) -> str:
-    """MCU fault bits as names joined by '+' ("none" when zero)."""
+def mcu_fault_text(faults: int) -> str:
+    """MCU fault bits as the log and the status line spell them: names joined by '+', "none"."""
     if not faults:
         return "none"
     return "+".join(n for b, n in sorted(FAULT_NAMES.items()) if faults & b) or hex(faults)
@@ -125,7 +125,7 @@ def _hello(a: int, build_id: float, text: str, ctx: EventContext) -> tuple[int, 
 def _mcu_fault(a: int, v: float, text: str, ctx: EventContext) -> tuple[int, str]:
     fault, faults, state = a & 0xFFFF, a >> 16 & 0xFFFF, a >> 32 & 0xFF
     return ERROR, "mcu: fault %s raised (latched: %s), MCU state %s" % (
-        FAULT_NAMES.get(fault, hex(fault)), fault_names(faults), mcu_state_name(state))
+        FAULT_NAMES.get(fault, hex(fault)), mcu_fault_text(faults), mcu_state_name(state))
 
 
 def _mcu_state(a: int, v: float, text: str, ctx: EventContext) -> tuple[int, str]:

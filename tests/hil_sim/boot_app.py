@@ -57,7 +57,7 @@ def run_app(link: BootLink, log: bool = True, telemetry_hz: float = TELEMETRY_HZ
                 if telem.state != p.STATE_DISARMED:
                     if log:
                         print("bootloader: ENTER_BOOTLOADER refused in state %s"
-                              % p.STATE_NAMES[telem.state], file=sys.stderr, flush=True)
+                              % p.MCU_STATE_NAMES[telem.state], file=sys.stderr, flush=True)
                 elif magic == p.BOOTLOADER_MAGIC:
                     if log:
                         print("bootloader: ENTER_BOOTLOADER: jumping to the ROM", file=sys.stderr,
