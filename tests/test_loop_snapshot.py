@@ -120,3 +120,16 @@ def test_every_event_formats_the_values_captured_at_the_event(caplog):
     assert any("protocol version 7" in t for t in lines), lines
     assert any("unknown event code 999" in t for t in lines), lines
     assert not any("something else" in t for t in lines)
+
+
+def test_the_vehicle_program_imports_no_simulator_backend_unless_configured():
+    import subprocess
+    import sys
+    code = ("import sys, firmware.__main__, firmware.loop, firmware.mcu_session, firmware.hal.clock, "
+            "firmware.hal.camera, firmware.hal.camera_v4l2, firmware.hal.serial_link, "
+            "firmware.gcs.loop_port\n"
+            "bad = [m for m in sys.modules if m.startswith(('tests', 'bench')) "
+            "or m in ('firmware.hal.sim_shm', 'firmware.hal.sim_pacer', 'firmware.hal.camera_sim')]\n"
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
