@@ -137,6 +137,16 @@ def rig(tmp_path: Path):
             relay.close()
 
 
+def _wait(cond, timeout: float) -> bool:
+    """Poll `cond` until it holds or `timeout` s passed."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 def test_ready_after_hello_watchdog_while_ticking_none_while_stuck(rig) -> None:
     proc, relay, listener, t_spawn = rig
 
@@ -153,7 +163,7 @@ def test_ready_after_hello_watchdog_while_ticking_none_while_stuck(rig) -> None:
     assert max(b - a for a, b in zip(waiting, waiting[1:])) < WATCHDOG_USEC / 1e6
 
     # 2. the tick pings the watchdog, well inside its interval
-    time.sleep(1.0)
+    assert _wait(lambda: len([t for t in listener.times("WATCHDOG=1") if t >= t_ready]) >= 10, 10.0)
     t_stop = time.monotonic()
     pings = [t for t in listener.times("WATCHDOG=1") if t_ready <= t < t_stop]
     assert len(pings) >= 5, f"{len(pings)} WATCHDOG=1 in {t_stop - t_ready:.1f} s"
@@ -162,10 +172,11 @@ def test_ready_after_hello_watchdog_while_ticking_none_while_stuck(rig) -> None:
 
     # 3. a stuck process sends nothing; pings resume when it runs again
     os.kill(proc.pid, signal.SIGSTOP)
-    time.sleep(FREEZE_S)
+    time.sleep(FREEZE_S)                 # the stall itself is what is tested
     t_cont = time.monotonic()
     os.kill(proc.pid, signal.SIGCONT)
-    time.sleep(0.5)
+    assert _wait(lambda: any(t > t_cont for t in listener.times("WATCHDOG=1")), 10.0), \
+        "no WATCHDOG=1 after SIGCONT"
     frozen = [t for t in listener.times("WATCHDOG=1") if t_stop + 0.1 < t < t_cont]
     assert frozen == []
     after = [t for t in listener.times("WATCHDOG=1") if t > t_cont]
@@ -182,5 +193,5 @@ def test_ready_after_hello_watchdog_while_ticking_none_while_stuck(rig) -> None:
     order = [m.partition("=")[0] for _, m in listener.messages]
     assert order.index("READY") < order.index("STOPPING")
     print(f"ready {t_ready - t_spawn:.2f} s after spawn (MCU held back {HOLD_S} s); "
-          f"{len(pings)} pings in 1 s, median gap {gaps[len(gaps) // 2] * 1000:.0f} ms; "
+          f"{len(pings)} pings in {t_stop - t_ready:.1f} s, median gap {gaps[len(gaps) // 2] * 1000:.0f} ms; "
           f"gap across SIGSTOP {after[0] - before:.2f} s")

@@ -198,7 +198,7 @@ def test_link_loss_reconnects_and_boots_again(tmp_path):
         first.stop()                                              # the serial port disappears
         i = lp.wait_for("link: lost")
         lp.wait_for("FAULT (fault): link", after=i - 3)
-        time.sleep(0.5)                                           # a few failed reconnects
+        time.sleep(0.5)           # the port stays away (time is the test): reconnects fail meanwhile
         second = HostMcu(work, plant=False).start()
         j = lp.wait_for("reconnected", after=i)
         lp.wait_for("FAULT -> BOOT (link back: boot again)", after=i)
@@ -224,7 +224,7 @@ def test_mcu_fault_stops_logs_and_clears(tmp_path, mcu):
         lp.wait_for(" -> FOLLOWING")
         n = len(lp.lines)
         os.kill(lp.proc.pid, signal.SIGSTOP)                      # the computer stalls: the MCU's
-        time.sleep(0.8)                                           # command watchdog trips
+        time.sleep(0.8)           # a stall longer than the command watchdog (time is the test)
         os.kill(lp.proc.pid, signal.SIGCONT)
         i = lp.wait_for("mcu: fault COMMAND_TIMEOUT", after=n)
         lp.wait_for("-> FAULT (fault): mcu fault", after=n)
@@ -412,21 +412,20 @@ def test_arm_button_on_a_gpio_line_arms_and_disarms(tmp_path, mcu):
     env = dict(os.environ, AINS_GPIO_SYSFS=str(sysfs))
     lp = LoopProc(cfg, "--max-ticks", "3000", env=env)
 
-    def press() -> None:                                       # held 0.3 s, then released 0.3 s
+    def press(seen: str, after: int = 0) -> int:              # held until the loop saw it
         value.write_text("0\n")
-        time.sleep(0.3)
+        i = lp.wait_for(seen, after=after)
         value.write_text("1\n")
-        time.sleep(0.3)
+        time.sleep(0.1)          # released for a few 50 Hz polls: the release is an input too
+        return i
 
     try:
         lp.wait_for("BOOT -> READY")
-        time.sleep(1.5)
+        time.sleep(1.5)           # nothing must happen for a while (time is the test)
         assert "ARMING" not in lp.log()                       # no auto_arm: waits for the button
-        press()
-        i = lp.wait_for("button: GPIO 17 pressed in READY: arm")
+        i = press("button: GPIO 17 pressed in READY: arm")
         lp.wait_for(" -> FOLLOWING", after=i)
-        press()
-        j = lp.wait_for("pressed in FOLLOWING: disarm", after=i)
+        j = press("pressed in FOLLOWING: disarm", after=i)
         lp.wait_for("FOLLOWING -> READY (disarm requested)", after=j)
         lp.proc.send_signal(signal.SIGTERM)
         assert lp.finish() == 0, lp.log()
