@@ -6,7 +6,7 @@ program as its own process and the MCU host build in lockstep, seeds 1–3 at 0.
 stops per speed, error = reference point past the marker along the route (signed; mean and max of
 the absolute values; `mission_stops_*` counts stops matched to a marker within 0.5 m,
 `mission_stations_reached_*` those within the ±5 cm tolerance). Calibration: tools/calibrate.py
-on three frames of yellow tape on a grey textured floor (tests/test_calibrate.py scenes), a region
+on three frames of yellow tape on a grey textured floor (tests/synth_frames.py tape_frame), a region
 inside the tape, k = 3; its own report (sample accepted, rest rejected), then the fitted range
 applied to the tape and the floor under other lighting: 20 % dimmer with a ±20 % gradient.
 """
@@ -26,7 +26,7 @@ from tests.hil_sim.cli import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 from tests.hil_sim.mcu_runner import build
-from tests.test_calibrate import scene, tape_hsv, write_frames
+from tests.synth_frames import TAPE_REGION, tape_frame, tape_hsv, write_frames
 from tools.hsv_stats import in_range
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -63,12 +63,12 @@ def _stops(tmp: Path) -> dict:
 
 
 def _calibration(tmp: Path) -> dict:
-    bright = [scene(YELLOW, 1.0, 0.0, s) for s in range(3)]
-    dim = [scene(YELLOW, 0.8, 0.2, 10 + s) for s in range(3)]
+    bright = [tape_frame(YELLOW, 1.0, 0.0, s) for s in range(3)]
+    dim = [tape_frame(YELLOW, 0.8, 0.2, 10 + s) for s in range(3)]
     src = write_frames(tmp, "bright", bright)
     overlay = tmp / "calib.toml"
     r = subprocess.run([sys.executable, str(ROOT / "tools/calibrate.py"), "--images", str(src),
-                        "--region", "235,200,20,100", "--k", "3", "--name", "yellow",
+                        "--region", ",".join(map(str, TAPE_REGION)), "--k", "3", "--name", "yellow",
                         "--write", str(overlay)], capture_output=True, text=True, cwd=ROOT, timeout=120)
     if r.returncode != 0:
         raise RuntimeError("calibrate.py failed: " + r.stderr.strip().splitlines()[-1])

@@ -5,13 +5,13 @@ All figures come from one run on one OpenCV thread, so the speed-up compares lik
 from __future__ import annotations
 
 import time
-import tracemalloc
 
 import cv2
 import numpy as np
 
 from firmware.config import load_config
 from firmware.vision import LineDetector
+from tests.support import alloc_per_call
 from tests.synth_frames import line_frame
 
 FRAMES = 300
@@ -37,23 +37,6 @@ def scenes() -> list[np.ndarray]:
              dict(curvature=-6e-4, distractors=[dict(kind="rect", center=(520, 90), size=(30, 20))]),
              dict(noise=6.0, gradient=0.3), dict(offset=40, motion_blur=9)]
     return [line_frame(seed=i, **spec).frame for i, spec in enumerate(specs)]
-
-
-def alloc_per_call(detector: LineDetector, frame: np.ndarray, calls: int = 50) -> int:
-    """Largest tracemalloc peak growth over one detect() call, in bytes, after warm-up."""
-    for _ in range(5):
-        detector.detect(frame)
-    tracemalloc.start()
-    worst = 0
-    try:
-        for _ in range(calls):
-            tracemalloc.reset_peak()
-            base = tracemalloc.get_traced_memory()[0]
-            detector.detect(frame)
-            worst = max(worst, tracemalloc.get_traced_memory()[1] - base)
-    finally:
-        tracemalloc.stop()
-    return worst
 
 
 def measure() -> dict[str, float | int]:

@@ -1,4 +1,4 @@
-"""Synthetic camera frames with known ground truth, for vision tests and benches.
+"""Synthetic camera frames with known ground truth, for vision and calibration tests and benches.
 
     scene = line_frame(offset=80, curvature=5e-4, noise=6, distractors=[speck((500, 60), 20)])
     scene.frame            # BGR uint8 image
@@ -12,11 +12,16 @@ The line is drawn row by row: its centre at row y is
 and its width tapers linearly from `line_width` at the bottom row to `top_width` at the top row,
 as perspective does. Degradations are applied in the order a camera would: lighting gradient,
 motion blur, sensor noise.
+
+    frames = [tape_frame((40, 200, 220), gain=0.8, gradient=0.2, seed=s) for s in range(3)]
+    tape_hsv(frames)       # HSV pixels from inside the tape (TAPE_REGION), for calibration figures
+    write_frames(tmp, "dim", frames)   # PNG files in tmp/dim, as tools/calibrate.py reads them
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Sequence
 
 import cv2
@@ -179,3 +184,34 @@ def pixel_to_floor_y(row: float, *, height_m: float, pitch_deg: float, hfov_deg:
     f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
     below = math.radians(pitch_deg) + math.atan((row - image_height / 2) / f)
     return height_m / math.tan(below)
+
+
+TAPE_REGION = (235, 200, 20, 100)   # x, y, w, h well inside the tape of tape_frame()
+
+
+def tape_frame(bgr_tape: Sequence[float], gain: float = 1.0, gradient: float = 0.0,
+               seed: int = 0) -> np.ndarray:
+    """A 640x480 grey, textured floor with a tape band; lighting gain and a left-right gradient."""
+    rng = np.random.default_rng(seed)
+    img = np.full((480, 640, 3), 120, np.float32) + rng.normal(0, 8, (480, 640, 1))
+    pts = np.array([[260, 479], [250, 300], [230, 100], [225, 0]], np.int32)
+    cv2.polylines(img, [pts], False, [float(c) for c in bgr_tape], thickness=60)
+    img += rng.normal(0, 4, img.shape)
+    ramp = 1.0 + gradient * (np.linspace(-1, 1, 640)[None, :, None])
+    return np.clip(img * gain * ramp, 0, 255).astype(np.uint8)
+
+
+def tape_hsv(frames: Sequence[np.ndarray]) -> np.ndarray:
+    """The HSV pixels (N x 3) inside TAPE_REGION of every frame, stacked."""
+    x, y, w, h = TAPE_REGION
+    return np.concatenate([cv2.cvtColor(f, cv2.COLOR_BGR2HSV)[y:y + h, x:x + w].reshape(-1, 3)
+                           for f in frames])
+
+
+def write_frames(tmp: Path, name: str, frames: Sequence[np.ndarray]) -> Path:
+    """Write frames as tmp/name/000.png, 001.png, ...; return the new directory."""
+    d = tmp / name
+    d.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(d / f"{i:03d}.png"), f)
+    return d

@@ -8,35 +8,10 @@ import numpy as np
 import pytest
 
 from firmware.config import load_config
+from tests.synth_frames import TAPE_REGION, tape_frame, tape_hsv, write_frames
 from tools.hsv_stats import circular_hue, fit_range, in_range
 
 ROOT = Path(__file__).resolve().parent.parent
-TAPE = (200, 150, 60, 60)  # x, y, w, h of the tape patch in the frames below
-
-
-def scene(bgr_tape, gain=1.0, gradient=0.0, seed=0):
-    """A 640x480 grey, textured floor with a tape band; lighting gain and a left-right gradient."""
-    rng = np.random.default_rng(seed)
-    img = np.full((480, 640, 3), 120, np.float32) + rng.normal(0, 8, (480, 640, 1))
-    pts = np.array([[260, 479], [250, 300], [230, 100], [225, 0]], np.int32)
-    cv2.polylines(img, [pts], False, [float(c) for c in bgr_tape], thickness=60)
-    img += rng.normal(0, 4, img.shape)
-    ramp = 1.0 + gradient * (np.linspace(-1, 1, 640)[None, :, None])
-    return np.clip(img * gain * ramp, 0, 255).astype(np.uint8)
-
-
-def write_frames(tmp: Path, name: str, frames) -> Path:
-    d = tmp / name
-    d.mkdir()
-    for i, f in enumerate(frames):
-        cv2.imwrite(str(d / f"{i:03d}.png"), f)
-    return d
-
-
-def tape_hsv(frames):
-    x, y, w, h = 235, 200, 20, 100  # well inside the tape
-    return np.concatenate([cv2.cvtColor(f, cv2.COLOR_BGR2HSV)[y:y + h, x:x + w].reshape(-1, 3)
-                           for f in frames])
 
 
 def run(*args):
@@ -55,13 +30,13 @@ def test_circular_hue_mean_straddles_zero():
 
 def test_region_calibration_generalises_to_other_lighting(tmp_path):
     yellow = (40, 200, 220)
-    bright = [scene(yellow, 1.0, 0.0, s) for s in range(3)]
+    bright = [tape_frame(yellow, 1.0, 0.0, s) for s in range(3)]
     # stated tolerance: the tape up to 20 % dimmer, with a ±20 % left-right gradient
-    dim = [scene(yellow, 0.8, 0.2, 10 + s) for s in range(3)]
+    dim = [tape_frame(yellow, 0.8, 0.2, 10 + s) for s in range(3)]
     src = write_frames(tmp_path, "bright", bright)
     overlay = tmp_path / "overlay.toml"
     overlay.write_text("[loop]\nspeed_m_s = 0.7\n")
-    r = run("--images", src, "--region", "235,200,20,100", "--k", "3", "--name", "yellow",
+    r = run("--images", src, "--region", ",".join(map(str, TAPE_REGION)), "--k", "3", "--name", "yellow",
             "--write", overlay, "--figures", tmp_path / "fig")
     assert r.returncode == 0, r.stderr
     assert "accepts" in r.stdout and "rejects" in r.stdout
@@ -83,7 +58,7 @@ def test_red_wraps_round_zero(tmp_path):
     rng = np.random.default_rng(3)
     frames = []
     for s in range(2):
-        f = scene((30, 30, 200), 1.0, 0.0, s)
+        f = tape_frame((30, 30, 200), 1.0, 0.0, s)
         # push the tape's hue either side of 0: some pixels slightly magenta, some slightly orange
         hsv = cv2.cvtColor(f, cv2.COLOR_BGR2HSV).astype(np.int16)
         tape = hsv[:, :, 1] > 100
@@ -99,7 +74,7 @@ def test_red_wraps_round_zero(tmp_path):
 
 
 def test_region_without_colour_is_a_clear_error(tmp_path):
-    src = write_frames(tmp_path, "grey", [scene((40, 200, 220), 1.0, 0.0, 0)])
+    src = write_frames(tmp_path, "grey", [tape_frame((40, 200, 220), 1.0, 0.0, 0)])
     r = run("--images", src, "--region", "500,10,50,50", "--figures", tmp_path)
     assert r.returncode == 2
     assert "no coloured pixels" in r.stderr and "Traceback" not in r.stderr
@@ -111,7 +86,7 @@ def test_region_without_colour_is_a_clear_error(tmp_path):
     (["--k", "0", "--auto"], "--k"),
 ])
 def test_bad_arguments(tmp_path, args, words):
-    src = write_frames(tmp_path, "f", [scene((40, 200, 220))])
+    src = write_frames(tmp_path, "f", [tape_frame((40, 200, 220))])
     r = run("--images", src, *args, "--figures", tmp_path)
     assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr
 
@@ -128,7 +103,7 @@ def test_wide_hue_spread_takes_every_hue():
 
 
 def test_write_into_a_directory_is_a_clear_error(tmp_path):
-    src = write_frames(tmp_path, "f", [scene((40, 200, 220))])
+    src = write_frames(tmp_path, "f", [tape_frame((40, 200, 220))])
     r = run("--images", src, "--auto", "--write", tmp_path, "--figures", tmp_path / "fig")
     assert r.returncode == 2 and "is a directory" in r.stderr and "Traceback" not in r.stderr
 

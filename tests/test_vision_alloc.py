@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 from firmware.config import load_config, replace
-from bench.vision import alloc_per_call
 from firmware.vision import LineDetector
+from tests.support import alloc_per_call
 from tests.synth_frames import line_frame, rect
 
 PER_CALL_LIMIT = 4096   # bytes: Python floats and OpenCV's small stats table, nothing image-sized

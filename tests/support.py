@@ -1,0 +1,51 @@
+"""Helpers shared by the test suites and the benches: waiting on a condition, measuring allocation.
+
+Not a test module (pytest collects nothing here), so bench/ may import it as well as tests/.
+"""
+from __future__ import annotations
+
+import time
+import tracemalloc
+from typing import Callable, TypeVar
+
+import numpy as np
+
+from firmware.vision import LineDetector
+
+T = TypeVar("T")
+
+
+def wait_until(predicate: Callable[[], T], timeout: float, what: str | Callable[[], str],
+               step: float = 0.005) -> T:
+    """Call predicate() until it returns something true and return that; fail after `timeout` s.
+
+    `what` names the condition in the failure message (a callable is asked only on failure, so it
+    may report the state at that moment). The predicate may do the polling itself (link.poll(),
+    link.service(...)): it is called once more after the deadline, so a slow host gets a last look.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        late = time.monotonic() >= deadline
+        value = predicate()
+        if value:
+            return value
+        if late:
+            raise AssertionError("not within %g s: %s" % (timeout, what() if callable(what) else what))
+        time.sleep(step)          # the poll interval, not a wait for anything in particular
+
+
+def alloc_per_call(detector: LineDetector, frame: np.ndarray, calls: int = 50) -> int:
+    """Largest tracemalloc peak growth over one detector.detect(frame) call, in bytes, after warm-up."""
+    for _ in range(5):
+        detector.detect(frame)
+    tracemalloc.start()
+    worst = 0
+    try:
+        for _ in range(calls):
+            tracemalloc.reset_peak()
+            base = tracemalloc.get_traced_memory()[0]
+            detector.detect(frame)
+            worst = max(worst, tracemalloc.get_traced_memory()[1] - base)
+    finally:
+        tracemalloc.stop()
+    return worst
