@@ -5,9 +5,11 @@ import os
 import socket
 import uuid
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
+from firmware.hal import sdnotify
 from firmware.hal.sdnotify import Notifier
 
 
@@ -67,13 +69,16 @@ def test_watchdog_is_rate_limited_to_four_per_interval(path_socket) -> None:
     assert _recv_all(sock) == [b"WATCHDOG=1"]
 
 
-def test_watchdog_every_call_when_interval_tiny(path_socket) -> None:
+def test_watchdog_every_call_when_interval_tiny(path_socket, monkeypatch) -> None:
     sock, path = path_socket
-    n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1"})   # gap rounds to 250 ns
-    for _ in range(50):
+    # The notifier's clock, 300 ns a call: each call comes after the 250 ns gap, on any machine.
+    ticks = iter(range(0, 300 * 50, 300))
+    monkeypatch.setattr(sdnotify, "time", SimpleNamespace(monotonic_ns=lambda: next(ticks)))
+    n = Notifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1"})   # 1 us interval: a 250 ns gap
+    for call in range(50):
         n.watchdog()
-    sent = len(_recv_all(sock))
-    assert sent >= 2   # more than the first one: the limiter does let later pings through
+        assert _recv_all(sock) == [b"WATCHDOG=1"], f"call {call} sent no ping (or more than one)"
+    assert n.errors == 0
 
 
 def test_no_watchdog_when_not_enabled_or_for_another_pid(path_socket) -> None:
