@@ -8,17 +8,11 @@ from firmware.config import load_config
 from tests.hil_sim.cli import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
-from tests.hil_sim.mcu_runner import build
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.timeout(300), pytest.mark.usefixtures("host_binary")]
 CFG = load_config()
 SAME = ("completed", "distance_m", "time_s", "rms_cte_m", "max_cte_m", "mean_abs_cte_m",
         "line_lost_events", "path_excess_pct", "mcu_faults")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def host_build():
-    build("host")
 
 
 def run(tmp_path, link, vehicle="inproc", spec="", course="small.json", speed=1.0):

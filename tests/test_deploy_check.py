@@ -44,10 +44,9 @@ def replay(frames: Path) -> str:
 
 
 @pytest.fixture
-def host_mcu(tmp_path: Path):
-    from tests.hil_sim.mcu_runner import HostMcu, build, build_id
-    build("host")            # a broken C build fails the test (RuntimeError), never a skip
-    with HostMcu(tmp_path / "mcu", clock="realtime", plant=False) as mcu:
+def host_mcu(tmp_path: Path, host_binary: Path):
+    from tests.hil_sim.mcu_runner import HostMcu, build_id
+    with HostMcu(tmp_path / "mcu", clock="realtime", plant=False, binary=host_binary) as mcu:
         mcu.build_id = build_id("host")
         yield mcu
 

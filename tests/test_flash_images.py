@@ -1,13 +1,12 @@
 """Image loaders (.bin/.elf/.hex), word alignment and the erase/write plan, without a chip."""
 from __future__ import annotations
 
-import shutil
 import struct
 from pathlib import Path
 
 import pytest
 
-from tests.hil_sim.boot_harness import build_test_elf, objcopy
+from tests.hil_sim.boot_harness import objcopy
 from tools.stm32boot.chip import STM32F405
 from tools.stm32boot.errors import ImageError
 from tools.stm32boot.image import Segment, Image, load_image, word_aligned
@@ -19,25 +18,18 @@ def _rec(rtype: int, offset: int, data: bytes) -> str:
     return ":" + (body + bytes([(-sum(body)) & 0xFF])).hex().upper()
 
 
-@pytest.fixture(scope="module")
-def elf(tmp_path_factory) -> Path:
-    if shutil.which("arm-none-eabi-gcc") is None:
-        pytest.skip("arm-none-eabi-gcc not installed (Debian gcc-arm-none-eabi; make deps)")
-    return build_test_elf(tmp_path_factory.mktemp("elf"))
-
-
-def test_elf_uses_physical_addresses_like_objcopy(elf: Path, tmp_path: Path) -> None:
-    image = load_image(str(elf))
-    reference = objcopy(elf, "binary", tmp_path / "ref.bin").read_bytes()
+def test_elf_uses_physical_addresses_like_objcopy(tiny_elf: Path, tmp_path: Path) -> None:
+    image = load_image(str(tiny_elf))
+    reference = objcopy(tiny_elf, "binary", tmp_path / "ref.bin").read_bytes()
     # .data runs at 0x20000000 but is stored after .text: one contiguous flash segment.
     assert [(s.address, len(s.data)) for s in image.segments] == [(0x0800_0000, len(reference))]
     assert image.segments[0].data == reference
     assert image.kind == "elf"
 
 
-def test_objcopy_hex_matches_elf(elf: Path, tmp_path: Path) -> None:
-    hex_image = load_image(str(objcopy(elf, "ihex", tmp_path / "ref.hex")))
-    assert hex_image.segments == load_image(str(elf)).segments
+def test_objcopy_hex_matches_elf(tiny_elf: Path, tmp_path: Path) -> None:
+    hex_image = load_image(str(objcopy(tiny_elf, "ihex", tmp_path / "ref.hex")))
+    assert hex_image.segments == load_image(str(tiny_elf)).segments
 
 
 def test_hex_segment_and_linear_addresses_and_gaps(tmp_path: Path) -> None:
@@ -124,12 +116,12 @@ def test_unreadable_file(tmp_path: Path) -> None:
         load_image(str(tmp_path / "missing.bin"))
 
 
-def test_bin_base_and_base_refused_for_elf(tmp_path: Path, elf: Path) -> None:
+def test_bin_base_and_base_refused_for_elf(tmp_path: Path, tiny_elf: Path) -> None:
     path = tmp_path / "a.bin"
     path.write_bytes(b"\x01" * 10)
     assert load_image(str(path), 0x0802_0000).segments == (Segment(0x0802_0000, b"\x01" * 10),)
     with pytest.raises(ImageError, match="--base applies to .bin"):
-        load_image(str(elf), 0x0802_0000)
+        load_image(str(tiny_elf), 0x0802_0000)
 
 
 def test_word_alignment_pads_with_ff_and_merges_shared_words() -> None:

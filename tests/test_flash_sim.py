@@ -3,13 +3,12 @@ verify, GO, dry run, via-app entry, erase variants, chip id, read-back."""
 from __future__ import annotations
 
 import random
-import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
 
-from tests.hil_sim.boot_harness import FLASH_BASE, BootSim, build_test_elf, objcopy, run_flash
+from tests.hil_sim.boot_harness import FLASH_BASE, BootSim, objcopy, run_flash
 
 KIB = 1024
 FLASH_SIZE = 1024 * KIB
@@ -24,13 +23,6 @@ def _ok(result) -> str:
     assert result.returncode == 0, result.stderr + result.stdout
     assert "Traceback" not in result.stderr
     return result.stdout
-
-
-@pytest.fixture(scope="module")
-def elf(tmp_path_factory) -> Path:
-    if shutil.which("arm-none-eabi-gcc") is None:
-        pytest.skip("arm-none-eabi-gcc not installed (Debian gcc-arm-none-eabi; make deps)")
-    return build_test_elf(tmp_path_factory.mktemp("elf"))
 
 
 def test_bin_write_verify_go(tmp_path: Path) -> None:
@@ -50,9 +42,9 @@ def test_bin_write_verify_go(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("fmt", ["elf", "ihex"])
-def test_elf_and_hex_images(tmp_path: Path, elf: Path, fmt: str) -> None:
-    reference = objcopy(elf, "binary", tmp_path / "ref.bin").read_bytes()
-    fw = elf if fmt == "elf" else objcopy(elf, "ihex", tmp_path / "tiny.hex")
+def test_elf_and_hex_images(tmp_path: Path, tiny_elf: Path, fmt: str) -> None:
+    reference = objcopy(tiny_elf, "binary", tmp_path / "ref.bin").read_bytes()
+    fw = tiny_elf if fmt == "elf" else objcopy(tiny_elf, "ihex", tmp_path / "tiny.hex")
     with BootSim(tmp_path) as sim:
         _ok(run_flash("--port", str(sim.link), *PTY, "--verify", "--go", str(fw)))
         flash = sim.flash()
@@ -144,13 +136,13 @@ def test_legacy_erase_command_when_get_offers_only_0x43(tmp_path: Path) -> None:
     assert flash[:len(image)] == image
 
 
-def test_dry_run_touches_no_port(tmp_path: Path, elf: Path) -> None:
-    result = run_flash("--port", str(tmp_path / "no-such-port"), "--go", "--dry-run", str(elf))
+def test_dry_run_touches_no_port(tmp_path: Path, tiny_elf: Path) -> None:
+    result = run_flash("--port", str(tmp_path / "no-such-port"), "--go", "--dry-run", str(tiny_elf))
     out = _ok(result)
     assert "erase: sector 0 (16 KiB, 0x08000000-0x08003FFF)" in out
     assert "write: 636 bytes in 3 blocks" in out and "go: 0x08000000" in out
     with BootSim(tmp_path) as sim:  # a live bootloader sees nothing either
-        _ok(run_flash("--port", str(sim.link), *PTY, "--dry-run", str(elf)))
+        _ok(run_flash("--port", str(sim.link), *PTY, "--dry-run", str(tiny_elf)))
         log = sim.log.read_text()
         flash = sim.stop()
     assert "synchronised" not in log and flash == b"\xff" * FLASH_SIZE

@@ -6,14 +6,9 @@ from firmware.config import load_config
 from tests.hil_sim.cli import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
-from tests.hil_sim.mcu_runner import build
 
+pytestmark = pytest.mark.usefixtures("host_binary")
 CFG = load_config()
-
-
-@pytest.fixture(scope="module", autouse=True)
-def host_build():
-    build("host")
 
 
 def run(tmp_path, spec="", controller="ains", speed=1.0, vehicle="process", course="small.json"):

@@ -14,15 +14,10 @@ from firmware.config import load_config
 from tests.hil_sim.cli import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
-from tests.hil_sim.mcu_runner import build
 
 MISSIONS = Path(__file__).resolve().parent / "hil_sim" / "missions"
 COURSE = load_course("delivery.json")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def host_build():
-    build("host")
+pytestmark = pytest.mark.usefixtures("host_binary")
 
 
 def run(tmp_path, mission, speed):
