@@ -49,3 +49,26 @@ def alloc_per_call(detector: LineDetector, frame: np.ndarray, calls: int = 50) -
     finally:
         tracemalloc.stop()
     return worst
+
+
+def polling(link, cond: Callable[[], T]) -> Callable[[], T]:
+    """A predicate for wait_until on a link's state: poll the link (non-blocking), then ask cond()."""
+    def predicate() -> T:
+        link.poll()
+        return cond()
+    return predicate
+
+
+def link_dropped(link) -> bool:
+    """One step of waiting for a link to notice its MCU is gone: poll, send, True once disconnected."""
+    link.poll()
+    link.send_setpoint(0, 0)
+    return not link.connected
+
+
+def link_back(link, clock_ns: Callable[[], int] = time.monotonic_ns) -> bool:
+    """One step of waiting for a link to come back: run its reconnect backoff, poll, True once it is
+    connected again and has the MCU's HELLO."""
+    link.service(clock_ns())
+    link.poll()
+    return link.connected and link.hello is not None

@@ -8,6 +8,7 @@ from __future__ import annotations
 import ctypes
 import random
 import struct
+import time
 import uuid
 
 import can
@@ -18,6 +19,7 @@ from firmware import protocol as P
 from firmware.config import load_config, replace
 from firmware.hal.link import LinkError, open_link
 from tests.hil_sim.mcu_runner import build
+from tests.support import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -355,12 +357,9 @@ def test_bus_off_error_frame_disconnects_and_reconnects(pair):
     link.poll()
     assert not link.connected and link.counters.io_errors == 1 and "bus-off" in link.last_error
     assert link.send_setpoint(0, 0) == -1
-    import time
-    deadline = time.monotonic() + 5
-    while not link.connected and time.monotonic() < deadline:
-        link.service(time.monotonic_ns())
-        time.sleep(0.005)
-    assert link.connected and link.counters.reconnects == 1
+    wait_until(lambda: link.service(time.monotonic_ns()) or link.connected, 5.0,
+               lambda: "no reconnect after bus-off: %r" % link.last_error)
+    assert link.counters.reconnects == 1
     assert [m.arbitration_id for m in drain(bus)][-1] == 0x028       # HELLO_REQUEST again
 
 

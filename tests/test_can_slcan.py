@@ -20,19 +20,15 @@ from firmware.config import load_config, replace
 from firmware.hal.link import open_link
 from tests.hil_sim import mcu_runner
 from tests.hil_sim.mcu_runner import HostMcu
+from tests.support import link_back, polling, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 CFG = load_config()
 
 
-@pytest.fixture(scope="module")
-def binary():
-    return mcu_runner.build("host")
-
-
 @pytest.fixture
-def mcu(tmp_path, binary):
-    with HostMcu(tmp_path, clock="realtime", plant=False, can=True, binary=binary) as m:
+def mcu(tmp_path, host_binary):
+    with HostMcu(tmp_path, clock="realtime", plant=False, can=True, binary=host_binary) as m:
         yield m
 
 
@@ -65,6 +61,7 @@ class Adapter:
         raise AssertionError("no answer to %r" % text)
 
     def frames(self, seconds: float) -> list[bytes]:
+        """Every frame heard in the next `seconds` (a listening window: for what must NOT come)."""
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             self.buf += self.ser.read(self.ser.in_waiting or 1)
@@ -72,8 +69,24 @@ class Adapter:
         self.buf = lines.pop()
         return [ln for ln in lines if ln.startswith(b"t")]
 
+    def frames_until(self, done, timeout: float = 5.0) -> list[bytes]:
+        """Frames heard until done(frames) is true; fails after `timeout` s."""
+        heard: list[bytes] = []
+
+        def enough() -> bool:
+            heard.extend(self.frames(0.02))
+            return done(heard)
+
+        wait_until(enough, timeout, lambda: "not in the frames heard: %r" % heard[-8:])
+        return heard
+
     def close(self) -> None:
         self.ser.close()
+
+
+def hellos(frames: list[bytes]) -> list[bytes]:
+    """The HELLO and HELLO_BUILD frames of node 1 among `frames`."""
+    return [f for f in frames if f[1:4] in (b"031", b"032")]
 
 
 def test_lawicel_commands(mcu):
@@ -96,13 +109,12 @@ def test_lawicel_commands(mcu):
         assert a.cmd("r0282") == b"z\r"
         assert a.cmd("x" * 60) == b"\a"              # over-long line
         assert a.cmd("") == b"\r" and a.cmd("M00000000") == b"\r" and a.cmd("Z0") == b"\r"
-        frames = a.frames(0.5)
-        ids = {int(f[1:4], 16) for f in frames}
-        assert {M.can_id(1, M.HEARTBEAT), M.can_id(1, M.TEL_STATE), M.can_id(1, M.TEL_SAFETY)} <= ids
+        periodic = {M.can_id(1, M.HEARTBEAT), M.can_id(1, M.TEL_STATE), M.can_id(1, M.TEL_SAFETY)}
+        frames = a.frames_until(lambda fs: periodic <= {int(f[1:4], 16) for f in fs})
         assert all(len(f) == 5 + 2 * int(f[4:5]) for f in frames)
         # HELLO_REQUEST (node 1) answered by HELLO + HELLO_BUILD, both with the MCU's seq
         assert a.cmd("t0282" + "0201") == b"z\r"
-        hello = [f for f in a.frames(0.3) if f[1:4] in (b"031", b"032")]
+        hello = hellos(a.frames_until(lambda fs: len(hellos(fs)) >= 2))
         assert [f[:5] for f in hello] == [b"t0318", b"t0326"] and hello[0][5:9] == hello[1][5:9]
         assert hello[0][9:11] == b"01"                  # protocol version 1
         assert a.cmd("C") == b"\r"
@@ -124,11 +136,12 @@ def test_lawicel_commands(mcu):
 
 
 def drive(link, seconds: float, speed: int = 300) -> None:
+    """Stream setpoints at 100 Hz for `seconds`, as the loop would, so the MCU's watchdog stays fed."""
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         link.send_setpoint(speed, 0)
         link.poll()
-        time.sleep(0.01)
+        time.sleep(0.01)          # paces the setpoint stream to the MCU (a peer), not a wait
 
 
 def test_bus_off_stops_the_motors_and_is_reported(mcu):
@@ -141,14 +154,16 @@ def test_bus_off_stops_the_motors_and_is_reported(mcu):
         assert link.heartbeat.bus_off_count == 0
         os.kill(mcu.proc.pid, signal.SIGUSR1)          # the MCU's controller goes bus-off for 200 ms
         lost = False
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
+
+        def faulted() -> bool:
+            nonlocal lost
             link.send_setpoint(300, 0)
             link.poll()
             lost = lost or link.link_lost(time.monotonic_ns())
-            if link.telemetry.state == P.STATE_FAULT and link.heartbeat.bus_off_count == 1:
-                break
-            time.sleep(0.01)
+            return link.telemetry.state == P.STATE_FAULT and link.heartbeat.bus_off_count == 1
+
+        wait_until(faulted, 5.0, step=0.01,
+                   what=lambda: "no bus-off fault reported: %r %r" % (link.telemetry, link.heartbeat))
         assert lost, "no telemetry during bus-off: the link must notice"
         t = link.telemetry
         assert t.state == P.STATE_FAULT and t.faults & P.FAULT_CAN_BUS_OFF
@@ -156,11 +171,9 @@ def test_bus_off_stops_the_motors_and_is_reported(mcu):
         assert link.heartbeat.bus_off_count == 1 and link.heartbeat.faults & P.FAULT_CAN_BUS_OFF
         assert not link.link_lost(time.monotonic_ns())  # back on the bus
         link.clear_faults()
-        deadline = time.monotonic() + 5.0
-        while link.telemetry.state != P.STATE_DISARMED and time.monotonic() < deadline:
-            link.poll()
-            time.sleep(0.01)
-        assert link.telemetry.state == P.STATE_DISARMED and link.telemetry.faults == 0
+        wait_until(polling(link, lambda: link.telemetry.state == P.STATE_DISARMED), 5.0,
+                   lambda: "not DISARMED after clear_faults: %r" % (link.telemetry,))
+        assert link.telemetry.faults == 0
 
 
 def test_adapter_unplugged_watchdog_stops_then_reconnect(mcu, tmp_path):
@@ -189,7 +202,7 @@ def test_adapter_unplugged_watchdog_stops_then_reconnect(mcu, tmp_path):
                 link.service(clock())
                 if link.next_retry_ns != before:
                     tries.append(link.next_retry_ns)
-                time.sleep(0.005)
+                time.sleep(0.005)                       # time is what is tested: the backoff's growth
             assert not link.connected and len(tries) >= 2
             assert "no such port" in link.last_error
             gaps = [b - a for a, b in zip(tries, tries[1:])]
@@ -201,23 +214,19 @@ def test_adapter_unplugged_watchdog_stops_then_reconnect(mcu, tmp_path):
             assert states[-1].faults & P.FAULT_COMMAND_TIMEOUT and states[-1].out_a == 0
             # plugged in again
             os.symlink(target, mcu.can_path)
-            deadline = time.monotonic() + 5.0
-            while not (link.connected and link.hello is not None) and time.monotonic() < deadline:
-                link.service(clock())
-                link.poll()
-                time.sleep(0.005)
-            assert link.connected and link.counters.reconnects == 1
+            wait_until(lambda: link_back(link, clock), 5.0,
+                       lambda: "no reconnect to the adapter: %r" % link.last_error)
+            assert link.counters.reconnects == 1
             n0 = link.telemetry_count
-            while link.telemetry_count < n0 + 3 and time.monotonic() < deadline:
-                link.poll()
-                time.sleep(0.005)
+            wait_until(polling(link, lambda: link.telemetry_count >= n0 + 3), 5.0,
+                       "three telemetry frames after the reconnect")
             assert link.telemetry.state == P.STATE_FAULT and link.telemetry.watchdog_trips == 1
     finally:
         spy.close()
 
 
-def test_lockstep_byte_accounting(tmp_path, binary):
-    with HostMcu(tmp_path, clock="lockstep", can=True, binary=binary) as mcu:
+def test_lockstep_byte_accounting(tmp_path, host_binary):
+    with HostMcu(tmp_path, clock="lockstep", can=True, binary=host_binary) as mcu:
         t = 0
         mcu.step(t, 0, 0)
         link = open_link(can_cfg(mcu), clock_ns=lambda: t * 1000)
@@ -240,7 +249,7 @@ def test_lockstep_byte_accounting(tmp_path, binary):
                     link.poll()
                     if link.telemetry_count != n0 or t % 20_000:
                         break
-                    time.sleep(0.001)
+                    time.sleep(0.001)   # a bounded look that may miss (checked >= 8 allows it), not a wait
                 tel = link.telemetry
                 if link.telemetry_count != n0 and tel.state == P.STATE_ARMED:
                     # every setpoint was in before its step: the telemetry of tick u shows u's
@@ -269,10 +278,8 @@ def test_garbled_slcan_lines_are_counted_not_raised(tmp_path):
             tel = M.encode_mcu(1, P.TELEMETRY, 9, bytes(range(44)))
             lines = b"".join(b"t%03X%d%s\r" % (i, len(d), d.hex().upper().encode()) for i, d in tel)
             os.write(master, b"t02\r" + b"z\r\a" + b"t0358ZZ\r" + lines)
-            deadline = time.monotonic() + 2.0
-            while link.telemetry_count == 0 and time.monotonic() < deadline:
-                link.poll()
-                time.sleep(0.005)
+            wait_until(polling(link, lambda: link.telemetry_count > 0), 2.0,
+                       lambda: "no telemetry through the garbled lines: %r" % (link.counters,))
             assert link.connected and link.telemetry_count == 1
             assert link.telemetry.uptime_ms == int.from_bytes(bytes(range(16, 20)), "little")
             assert link.counters.rx_errors == 2                     # the two garbled lines
@@ -299,6 +306,8 @@ def test_adapter_survives_random_input_under_asan(tmp_path):
                     chunk = rnd.choice(words) + rnd.choice([b"\r", b"\n", b"\a", b""])
                 a.ser.write(chunk)
             a.ser.write(b"\r\r")
+            # Kept: lets the adapter work through the noise before its answers are flushed. There is
+            # no marker to wait for: any command's answer may also stand in the noise's answers.
             time.sleep(0.3)
             a.ser.reset_input_buffer()
             a.buf = b""

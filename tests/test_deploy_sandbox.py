@@ -25,13 +25,13 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path, PurePosixPath
 
 import cv2
 import pytest
 
 from firmware import install
+from tests.support import wait_until
 from tests.synth_frames import line_frame
 from tests.test_deploy_notify_loop import NotifyListener
 
@@ -179,9 +179,8 @@ pytestmark = pytest.mark.skipif(
     reason="needs root, unshare/setpriv/mount, mount namespaces and PR_SET_MDWE (Linux >= 6.3)")
 
 
-def test_loop_runs_in_the_units_sandbox(tmp_path: Path) -> None:
-    from tests.hil_sim.mcu_runner import HostMcu, build
-    build("host")
+def test_loop_runs_in_the_units_sandbox(tmp_path: Path, host_binary: Path) -> None:
+    from tests.hil_sim.mcu_runner import HostMcu
     unit = _settings(install.checkout_unit(
         install.Target(root=Path("/"), user="ains", config_dir=PurePosixPath("/etc/ains"))))
     # the settings emulated here are the unit's own
@@ -201,7 +200,7 @@ def test_loop_runs_in_the_units_sandbox(tmp_path: Path) -> None:
     for i in range(4):
         cv2.imwrite(str(frames / f"f{i}.png"), line_frame(offset=8 * i).frame)
     groups = [grp.getgrnam(g).gr_gid for g in install.GROUPS if _has_group(g)]
-    with HostMcu(tmp_path / "mcu", clock="realtime", plant=False) as mcu:
+    with HostMcu(tmp_path / "mcu", clock="realtime", plant=False, binary=host_binary) as mcu:
         # the port as on the vehicle: root:dialout 0660, reachable through the dialout group only
         dialout = grp.getgrnam("dialout").gr_gid
         os.chown(mcu.uart_slave, 0, dialout)
@@ -247,8 +246,8 @@ def test_loop_runs_in_the_units_sandbox(tmp_path: Path) -> None:
             assert os.sched_getscheduler(proc.pid) == os.SCHED_FIFO      # CAP_SYS_NICE did it
             assert os.sched_getparam(proc.pid).sched_priority == 10
             assert int(status["VmLck"].split()[0]) > 0                   # mlockall: CAP_IPC_LOCK
-            time.sleep(1.0)
-            assert len([t for t in listener.times("WATCHDOG=1") if t > t_ready]) >= 2
+            wait_until(lambda: len([t for t in listener.times("WATCHDOG=1") if t > t_ready]) >= 2, 10.0,
+                       "two WATCHDOG=1 pings after READY=1 from the sandboxed loop")
         finally:
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)

@@ -138,7 +138,7 @@ def test_sync_does_not_take_chatter_for_an_ack() -> None:
                 os.write(master, b"\x79" * 64)
             except BlockingIOError:
                 pass  # nobody reading: drop, as a UART would
-            time.sleep(0.005)
+            time.sleep(0.005)  # paces the chattering peer (about 12 kB/s), not a wait
 
     thread = threading.Thread(target=chatter, daemon=True)
     thread.start()

@@ -9,6 +9,7 @@ import serial
 
 from tests.hil_sim.boot_harness import BootSim, run_flash
 from tests.hil_sim.flash_model import FLASH_BASE, ChipMemory, sector_starts
+from tests.support import wait_until
 
 ACK, NACK = b"\x79", b"\x1f"
 
@@ -157,19 +158,25 @@ def test_app_mode_chatters_answers_hello_and_jumps(tmp_path: Path) -> None:
         ser.write(b"\x00" + p.frame_bytes(p.HELLO_REQUEST, 0))
         frames = []
         dec = p.Decoder()
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and not ({p.HELLO, p.TELEMETRY} <= {f[0] for f in frames}):
-            frames += [(f.type, bytes(f.payload)) for f in dec.feed(ser.read(64))]
+
+        def heard_both() -> bool:
+            frames.extend((f.type, bytes(f.payload)) for f in dec.feed(ser.read(64)))
+            return {p.HELLO, p.TELEMETRY} <= {t for t, _ in frames}
+
+        wait_until(heard_both, 5.0, "HELLO and TELEMETRY from the application")
         hello = p.Hello().decode(next(pl for t, pl in frames if t == p.HELLO))
         assert hello.board == 1
         assert p.Telemetry().decode(next(pl for t, pl in frames if t == p.TELEMETRY)).state == 0
         ser.write(b"\x7f")                       # the application ignores the ROM's sync
         ser.write(b"\x00" + p.frame_bytes(p.ENTER_BOOTLOADER, 1, p.bootloader_payload(0x12345678)))
-        time.sleep(0.1)                          # wrong magic: still the application, chattering
-        ser.reset_input_buffer()
-        assert any(f.type == p.TELEMETRY for f in p.Decoder().feed(ser.read(200)))
+
+        def took_both() -> bool:     # wrong magic: still the application, chattering, both frames taken
+            return any(p.Telemetry().decode(f.payload).frames_ok >= 2 for f in dec.feed(ser.read(64))
+                       if f.type == p.TELEMETRY)
+
+        wait_until(took_both, 5.0, "telemetry counting the ENTER_BOOTLOADER with the wrong magic")
         ser.write(b"\x00" + p.frame_bytes(p.ENTER_BOOTLOADER, 2, p.bootloader_payload()))
-        time.sleep(0.1)
+        wait_until(lambda: "jumping to the ROM" in sim.log.read_text(), 5.0, "the jump to the ROM")
         ser.reset_input_buffer()
         ser.timeout = 0.2
         assert ser.read(1) == b""                # the ROM is silent until asked

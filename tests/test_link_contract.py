@@ -16,6 +16,7 @@ from firmware.config import load_config, replace
 from firmware.hal.link import Link, LinkError, open_link
 from tests.hil_sim import mcu_runner
 from tests.hil_sim.mcu_runner import HostMcu
+from tests.support import link_back, link_dropped, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -23,14 +24,9 @@ KINDS = ["serial", "can"]
 CFG = load_config()
 
 
-@pytest.fixture(scope="module")
-def binary():
-    return mcu_runner.build("host")
-
-
 @pytest.fixture
-def mcu(tmp_path, binary, kind):
-    with HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can", binary=binary) as m:
+def mcu(tmp_path, host_binary, kind):
+    with HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can", binary=host_binary) as m:
         yield m
 
 
@@ -62,21 +58,20 @@ def link(kind, mcu):
 
 def pump(link: Link, until, timeout_s: float = 5.0, sending=None, period_s: float = 0.02):
     """Poll (and optionally send every period_s) until until() is true; fail after timeout_s."""
-    deadline = time.monotonic() + timeout_s
     next_send = 0.0
-    while True:
+
+    def step() -> bool:
+        nonlocal next_send
         now = time.monotonic()
-        if sending is not None and now >= next_send:
+        if sending is not None and now >= next_send:      # paces the sending, as the loop would
             sending()
             next_send = now + period_s
         link.poll()
-        if until():
-            return
-        if now > deadline:
-            pytest.fail("condition not met within %.1f s; connected=%s %r %r last_error=%r decoder=%r"
-                        % (timeout_s, link.connected, link.telemetry, link.counters, link.last_error,
-                           getattr(getattr(link, "decoder", None), "counters", lambda: None)()))
-        time.sleep(0.001)
+        return until()
+
+    wait_until(step, timeout_s, lambda: "connected=%s %r %r last_error=%r decoder=%r"
+               % (link.connected, link.telemetry, link.counters, link.last_error,
+                  getattr(getattr(link, "decoder", None), "counters", lambda: None)()), step=0.001)
 
 
 def inject_garbage(kind: str, link: Link) -> tuple[int, int, int]:
@@ -269,9 +264,10 @@ def test_configure_a_faulted_mcu(link):
     pump(link, lambda: link.telemetry.state == P.STATE_DISARMED)
 
 
-def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
+def test_reconnect_after_mcu_restart(kind, tmp_path, host_binary):
     clock = time.monotonic_ns
-    first = HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can", binary=binary).start()
+    first = HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can",
+                    binary=host_binary).start()
     try:
         cfg = link_config(kind, first, reconnect_min_s=0.05, reconnect_max_s=0.4)
         with open_link(cfg, clock) as lk:
@@ -284,12 +280,7 @@ def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
             # other pty on the machine: reopening it would reach a stranger)
             if os.path.lexists(path_of(kind, first)):
                 os.unlink(path_of(kind, first))
-            deadline = time.monotonic() + 5.0
-            while lk.connected and time.monotonic() < deadline:
-                lk.poll()
-                lk.send_setpoint(0, 0)
-                time.sleep(0.005)
-            assert not lk.connected, "the loss was not noticed"
+            wait_until(lambda: link_dropped(lk), 5.0, "the loss was not noticed")
             assert lk.counters.io_errors >= 1 and lk.last_error
             assert lk.poll() == 0 and lk.send_setpoint(0, 0) == -1 and lk.arm() == -1
             assert lk.link_lost(clock())
@@ -297,18 +288,14 @@ def test_reconnect_after_mcu_restart(kind, tmp_path, binary):
             t_end = time.monotonic() + 0.3
             while time.monotonic() < t_end:
                 lk.service(clock())
-                time.sleep(0.005)
+                time.sleep(0.005)                         # time is what is tested: 0.3 s of retries
             assert not lk.connected and lk.counters.reconnects == 0
             second = HostMcu(tmp_path, clock="realtime", plant=False, can=kind == "can",
-                             binary=binary).start()
+                             binary=host_binary).start()
             try:
                 assert path_of(kind, second) == path_of(kind, first)
-                deadline = time.monotonic() + 10.0
-                while not (lk.connected and lk.hello is not None) and time.monotonic() < deadline:
-                    lk.service(clock())
-                    lk.poll()
-                    time.sleep(0.005)
-                assert lk.connected and lk.hello is not None
+                wait_until(lambda: link_back(lk, clock), 10.0,
+                           lambda: "no reconnect to the new MCU: %r" % lk.last_error)
                 assert lk.counters.reconnects == 1
                 n0 = lk.telemetry_count
                 pump(lk, lambda: lk.telemetry_count > n0 + 3)

@@ -19,6 +19,7 @@ import pytest
 from firmware import protocol as P
 from firmware.config import load_config, replace
 from firmware.hal.link import LinkClosed, LinkError, LinkTimeout, open_link
+from tests.support import polling, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 CFG = load_config()
@@ -53,7 +54,7 @@ class Peer:
             try:
                 data = os.read(self.master, 4096)
             except BlockingIOError:
-                time.sleep(0.002)
+                time.sleep(0.002)             # the poll interval of a read that returns what came
                 continue
             out += [(f.type, f.seq, bytes(f.payload)) for f in self.dec.feed(data)]
         return out
@@ -85,14 +86,6 @@ def peer(tmp_path):
 
 def serial_cfg(port: str, **kw):
     return replace(CFG, "link", kind="serial", port=port, **kw).link
-
-
-def wait_for(cond, link, timeout_s=2.0):
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        link.poll()
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.002)
 
 
 # ---- errors: one line naming the port or key -----------------------------------------------------
@@ -163,7 +156,8 @@ def test_loop_url_counts_every_byte_written():
         assert link.counters.tx_bytes == 1 + 8 + 12 and link.counters.tx_frames == 2
         assert link.param_set(P.P_ACCEL, 2500.0) == seq + 1
         assert link.counters.tx_bytes == 1 + 8 + 12 + 13
-        wait_for(lambda: link.counters.rx_frames == 3, link)   # loopback: our own frames return
+        wait_until(polling(link, lambda: link.counters.rx_frames == 3), 2.0,
+                   "loopback: our own three frames return")
         assert link.counters.rx_errors == 0
 
 
@@ -236,7 +230,7 @@ def test_receive_records_and_link_timeout(peer):
                   + P.frame_bytes(P.HELLO, 2, struct.pack("<BBBBIBB", 1, 0, 1, 0, 0xABCD, 0, 0))
                   + P.frame_bytes(P.PARAM_ACK, 77, struct.pack("<BBf", 2, 0, 2500.0))
                   + P.frame_bytes(P.FAULT, 3, struct.pack("<HHB", 2, 2, 4)))
-        wait_for(lambda: link.fault_events == 1, link)
+        wait_until(polling(link, lambda: link.fault_events == 1), 2.0, "one fault event")
         t = link.telemetry
         assert (t.state, t.uptime_ms, t.battery_mv) == (P.STATE_ARMED, 1234, 11800)
         assert link.telemetry_ns == clock.t and link.telemetry_count == 1
@@ -248,7 +242,7 @@ def test_receive_records_and_link_timeout(peer):
         assert link.link_lost(clock.t + 300_000_001)
         # garbage is counted, never raised
         peer.send(b"\x13\x37\x00\x02\x01\x00" + b"\xff" * 100 + b"\x00" + telemetry_frame(4, uptime_ms=5))
-        wait_for(lambda: link.telemetry.uptime_ms == 5, link)
+        wait_until(polling(link, lambda: link.telemetry.uptime_ms == 5), 2.0, "the telemetry of uptime 5 ms")
         assert link.counters.rx_errors == 3
         assert link.decoder.counters() == {"ok": 5, "crc": 0, "length": 2, "cobs": 1, "version": 0,
                                            "unknown": 0}

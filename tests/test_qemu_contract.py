@@ -19,6 +19,7 @@ from firmware.hal.link import open_link
 from tests.hil_sim import mcu_runner
 from tests.hil_sim.qemu_runner import BOARD, QemuMcu
 from tests.qemu_tier import qemu_tools  # noqa: F401  (autouse: skip or, in CI, fail without QEMU)
+from tests.support import link_back, link_dropped, wait_until
 from tests.test_link_contract import (  # noqa: F401  (collected here, run against QEMU)
     CFG,
     link,
@@ -86,23 +87,14 @@ def test_reconnect_after_qemu_restart(tmp_path, image):
             up0 = lk.telemetry.uptime_ms
             first.stop()                         # QEMU ends; the runner removes its link symlink
             assert not os.path.lexists(first.link_path)
-            deadline = time.monotonic() + 5.0
-            while lk.connected and time.monotonic() < deadline:
-                lk.poll()
-                lk.send_setpoint(0, 0)
-                time.sleep(0.005)
-            assert not lk.connected, "the loss was not noticed"
+            wait_until(lambda: link_dropped(lk), 5.0, "the loss was not noticed")
             assert lk.counters.io_errors >= 1 and lk.last_error
             assert lk.link_lost(clock())
             second = QemuMcu(tmp_path, plant=False, image=image).start()
             try:
                 assert second.link_path == first.link_path
-                deadline = time.monotonic() + 15.0
-                while not (lk.connected and lk.hello is not None) and time.monotonic() < deadline:
-                    lk.service(clock())
-                    lk.poll()
-                    time.sleep(0.005)
-                assert lk.connected and lk.hello is not None
+                wait_until(lambda: link_back(lk, clock), 15.0,
+                           lambda: "no reconnect to the restarted QEMU: %r" % lk.last_error)
                 assert lk.hello.build_id == mcu_runner.build_id(BOARD)
                 assert lk.counters.reconnects == 1
                 n0 = lk.telemetry_count

@@ -17,6 +17,7 @@ from tests.hil_sim import mcu_runner
 from tests.hil_sim.qemu_runner import BOARD, QemuMcu
 from tests.hil_sim.vehicle import Vehicle
 from tests.qemu_tier import qemu_tools  # noqa: F401  (autouse: skip or, in CI, fail without QEMU)
+from tests.support import polling, wait_until
 from tests.test_link_contract import CFG, link_config
 
 pytestmark = pytest.mark.timeout(120)
@@ -69,11 +70,8 @@ class Rig:
         while t < end:
             grant_ms = (t + SLICE_US) // 1000
             mcu.send_plant(*self.vehicle.encoders(), time_us=t + self._wall_minus_mcu, hold_ms=grant_ms)
-            limit = time.monotonic() + 10.0
-            while mcu.last_tick_us() < grant_ms * 1000:
-                self.link.poll()
-                assert time.monotonic() < limit, "the firmware did not reach its grant within 10 s"
-                time.sleep(0.0002)
+            wait_until(polling(self.link, lambda: mcu.last_tick_us() >= grant_ms * 1000), 10.0,
+                       "the firmware reaching its grant", step=0.0002)
             a, b = self._take_outputs()
             t_new = mcu.last_tick_us()
             self.vehicle.step(a, b, (t_new - t) * 1e-6)
@@ -101,7 +99,7 @@ class Rig:
             self.link.poll()
             if until is not None and until():
                 return True
-            time.sleep(0.004)
+            time.sleep(0.004)        # the free-running plant's period (a peer's pace), not a wait
         return until is None
 
 
