@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from firmware.steering import transform_range
+from firmware.steering_map import transform_range
 
 
 def test_endpoints_and_midpoint_map_linearly() -> None:

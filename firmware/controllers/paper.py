@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 
 from firmware.controllers import Controller
-from firmware.steering import transform_range
+from firmware.steering_map import transform_range
 
 
 class PaperController(Controller):

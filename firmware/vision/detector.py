@@ -6,7 +6,7 @@ import math
 import numpy as np
 
 from firmware.config import Config
-from firmware.steering import transform_range
+from firmware.steering_map import transform_range
 from firmware.vision.fast import FastPipeline
 from firmware.vision.paper import PaperPipeline
 from firmware.vision.record import Detection

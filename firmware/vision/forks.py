@@ -20,7 +20,7 @@ import numpy as np
 
 from firmware.camera_model import CameraModel
 from firmware.config import Config
-from firmware.steering import transform_range
+from firmware.steering_map import transform_range
 from firmware.vision.colors import hsv_ranges
 from firmware.vision.roi import band_edges, roi_for
 

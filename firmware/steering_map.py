@@ -1,4 +1,4 @@
-"""Detection → steering: the AINS paper's transform-range mapping.
+"""Detection angle → steering angle: the AINS paper's transform-range mapping.
 
 The paper maps the line angle seen by the camera, x ∈ [a, b] (`[steering] input_range_deg`), onto the
 vehicle's steering range y ∈ [c, d] (`output_range_deg`) with y = (x − a)(d − c)/(b − a) + c, clamped
