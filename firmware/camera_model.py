@@ -81,9 +81,3 @@ class CameraModel:
         """Distance of floor points along the optical axis (<= 0: behind the camera)."""
         sp, cp = math.sin(self.pitch), math.cos(self.pitch)
         return cp * (x - self.forward_m) + sp * self.height_m + 0.0 * y
-
-    def view_footprint(self) -> np.ndarray:
-        """Floor points (vehicle frame) under the four image corners, clipped just below the horizon."""
-        top = max(0.0, self.horizon_v + 2.0)
-        corners = ((0.0, self.height), (self.width, self.height), (self.width, top), (0.0, top))
-        return np.array([self.pixel_to_ground(u, v) for u, v in corners])
