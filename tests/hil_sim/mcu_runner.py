@@ -44,6 +44,7 @@ import time
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Self
 
 REPO = Path(__file__).resolve().parents[2]
 MCU_DIR = REPO / "mcu"
@@ -113,7 +114,76 @@ class McuError(RuntimeError):
     """The MCU process did not start, or its plant port failed."""
 
 
-class HostMcu:
+class McuProcess:
+    """The lifecycle every MCU runner shares: one process, its stderr log and its plant socket.
+
+    A runner's __init__ sets `proc`, `_sock`, `_returncode`, `_finalizer` (None) and `_stderr_path`;
+    its start() calls _spawn(), its stop() calls _end_process() and, after its own clean-up, _release().
+    """
+
+    proc: subprocess.Popen | None
+    _sock: socket.socket | None
+    _returncode: int | None
+    _stderr_path: Path
+
+    def _spawn(self, args: list[str], **popen) -> None:
+        """Start the process, stderr into the log, killed when the runner is garbage-collected."""
+        stderr = open(self._stderr_path, "wb")
+        try:
+            self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                         stderr=stderr, **popen)
+        finally:
+            stderr.close()
+        self._finalizer = weakref.finalize(self, _kill, self.proc)
+
+    def _end_process(self) -> None:
+        """SIGTERM, wait up to 5 s (then kill), keep the exit code; close the plant socket."""
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._returncode = self.proc.returncode
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def _release(self) -> int:
+        """Let go of the ended process (its stdout, the finalizer); return its exit code."""
+        assert self.proc is not None and self._returncode is not None
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        if self._finalizer is not None:
+            self._finalizer.detach()
+        self.proc = None
+        return self._returncode
+
+    def _stopped_code(self) -> int:
+        """What stop() returns when there is no process (never started, or stopped before)."""
+        return 0 if self._returncode is None else self._returncode
+
+    def __enter__(self) -> Self:
+        if self.proc is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stderr_text(self) -> str:
+        try:
+            return self._stderr_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+
+class HostMcu(McuProcess):
     """One host-build MCU process with its UART pty and plant port (see the module docstring)."""
 
     def __init__(self, workdir: Path, *, clock: str = "realtime", drive: str = "differential",
@@ -163,13 +233,7 @@ class HostMcu:
                 "--clock", self.clock, "--drive", self.drive]
         if self.can:
             args += ["--can-slcan", "pty:" + self.can_path]
-        stderr = open(self._stderr_path, "wb")
-        try:
-            self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                         stderr=stderr)
-        finally:
-            stderr.close()
-        self._finalizer = weakref.finalize(self, _kill, self.proc)
+        self._spawn(args)
         try:
             self._read_banner()
             if self.plant:
@@ -228,41 +292,9 @@ class HostMcu:
     def stop(self) -> int:
         """SIGTERM, wait, return the exit code (safe to call twice)."""
         if self.proc is None:
-            return 0 if self._returncode is None else self._returncode
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._returncode = self.proc.returncode
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-        if self._finalizer is not None:
-            self._finalizer.detach()
-        self.proc = None
-        return self._returncode
-
-    def __enter__(self) -> "HostMcu":
-        if self.proc is None:
-            self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def stderr_text(self) -> str:
-        try:
-            return self._stderr_path.read_text(errors="replace")
-        except OSError:
-            return ""
+            return self._stopped_code()
+        self._end_process()
+        return self._release()
 
     # ---- plant port -----------------------------------------------------------------------
 

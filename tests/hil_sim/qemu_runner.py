@@ -47,7 +47,6 @@ import os
 import re
 import selectors
 import shutil
-import signal
 import socket
 import struct
 import subprocess
@@ -56,10 +55,10 @@ import termios
 import threading
 import time
 import tty
-import weakref
 from pathlib import Path
 
-from tests.hil_sim.mcu_runner import PLANT_IN, PLANT_OUT, PLANT_OUTPUTS, PLANT_STEP, McuError, PlantOut, build
+from tests.hil_sim.mcu_runner import (PLANT_IN, PLANT_OUT, PLANT_OUTPUTS, PLANT_STEP, McuError, McuProcess,
+                                      PlantOut, build)
 
 QEMU = "qemu-system-arm"
 MACHINE = "netduinoplus2"
@@ -99,13 +98,7 @@ def plant_unframe(encoded: bytes, size: int) -> bytes | None:
     return raw[:size]
 
 
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
-
-
-class QemuMcu:
+class QemuMcu(McuProcess):
     """The netduinoplus2 firmware in QEMU with its UART pty and plant port (see the module docstring)."""
 
     def __init__(self, workdir: Path, *, clock: str = "realtime", drive: str = "differential",
@@ -176,13 +169,7 @@ class QemuMcu:
                 "-qmp", "unix:%s,server=on,wait=off" % qmp_path,
                 "-serial", "pty", "-serial", "unix:%s,server=on,wait=on" % sock_path]
         self._qmp_path = qmp_path
-        stderr = open(self._stderr_path, "wb")
-        try:
-            self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                         stderr=stderr, start_new_session=True)
-        finally:
-            stderr.close()
-        self._finalizer = weakref.finalize(self, _kill, self.proc)
+        self._spawn(args, start_new_session=True)
         try:
             self._attach_uart()
             self._connect_plant(sock_path)
@@ -304,18 +291,8 @@ class QemuMcu:
             self._thread.join(5.0)
             self._thread = None
         if self.proc is None:
-            return 0 if self._returncode is None else self._returncode
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._returncode = self.proc.returncode
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+            return self._stopped_code()
+        self._end_process()
         if self._slave_fd is not None:
             os.close(self._slave_fd)
             self._slave_fd = None
@@ -327,29 +304,7 @@ class QemuMcu:
         if self._sockdir is not None:
             shutil.rmtree(self._sockdir, ignore_errors=True)
             self._sockdir = None
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-        if self._finalizer is not None:
-            self._finalizer.detach()
-        self.proc = None
-        return self._returncode
-
-    def __enter__(self) -> "QemuMcu":
-        if self.proc is None:
-            self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def stderr_text(self) -> str:
-        try:
-            return self._stderr_path.read_text(errors="replace")
-        except OSError:
-            return ""
+        return self._release()
 
     # ---- plant port -----------------------------------------------------------------------
 
