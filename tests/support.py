@@ -1,4 +1,5 @@
-"""Helpers shared by the test suites and the benches: waiting on a condition, measuring allocation.
+"""Helpers shared by the test suites and the benches: waiting on a condition (with the link
+predicates the suites wait on), measuring allocation.
 
 Not a test module (pytest collects nothing here), so bench/ may import it as well as tests/.
 """

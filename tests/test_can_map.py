@@ -133,6 +133,14 @@ class CanCore:
         self.push(*M.encode_cmd(NODE, msg_type, seq, payload))
         return seq
 
+    def arm_and_drive(self, speed: int, setpoints: int) -> None:
+        """ARM, then `setpoints` fresh setpoints of `speed`, 10 ms apart."""
+        self.cmd(P.ARM)
+        self.run(1)
+        for _ in range(setpoints):
+            self.cmd(P.SETPOINT, P.setpoint_payload(speed, 0))
+            self.run(10)
+
     def run(self, ms: int) -> None:
         self.lib.tb_run_ms(ms)
         while self.lib.tb_tx_take(self.uart, len(self.uart)):
@@ -204,11 +212,7 @@ def test_core_stale_seq_over_can(core):
 
 
 def test_only_fresh_setpoints_feed_the_watchdog_over_can(core, lib):
-    core.cmd(P.ARM)
-    core.run(1)
-    for _ in range(20):
-        core.cmd(P.SETPOINT, P.setpoint_payload(300, 0))
-        core.run(10)
+    core.arm_and_drive(300, 20)
     assert core.state == ST_ARMED
     s = core.seq
     # 600 ms of everything but fresh setpoints: stale and duplicate ones, bad-DLC and other-node
@@ -228,11 +232,7 @@ def test_only_fresh_setpoints_feed_the_watchdog_over_can(core, lib):
 
 
 def test_bus_off_stops_the_motors_and_latches(core, lib):
-    core.cmd(P.ARM)
-    core.run(1)
-    for _ in range(30):
-        core.cmd(P.SETPOINT, P.setpoint_payload(500, 0))
-        core.run(10)
+    core.arm_and_drive(500, 30)
     assert lib.tb_out(0) != 0
     lib.tb_set_can_bus_off(True)                 # nothing passes while bus-off
     core.run(300)
