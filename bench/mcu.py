@@ -8,7 +8,8 @@ import subprocess
 from tests.hil_sim.mcu_runner import BUILD_DIR, build
 
 
-def _sections(elf) -> dict[str, int]:
+def elf_sections(elf) -> dict[str, int]:
+    """Section name -> size in bytes of an ELF (arm-none-eabi-objdump -h), for the flash/RAM figures."""
     out = subprocess.run(["arm-none-eabi-objdump", "-h", str(elf)], capture_output=True, text=True,
                          check=True).stdout
     return {m.group(1): int(m.group(2), 16)
@@ -17,7 +18,7 @@ def _sections(elf) -> dict[str, int]:
 
 def measure() -> dict[str, float | int]:
     elf = build("stm32f405")
-    sec = _sections(elf)
+    sec = elf_sections(elf)
     flash = sec[".isr_vector"] + sec[".text"] + sec.get(".ARM.exidx", 0)
     ram = sec.get(".data", 0) + sec[".bss"] + sec.get(".noinit", 0)   # without the stack reserve
     build("tools")

@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.mcu import _sections
+from bench.mcu import elf_sections
 from firmware import protocol as P
 from firmware.config import load_config, replace
 from firmware.hal.link import open_link
@@ -71,7 +71,7 @@ def measure() -> dict[str, float | int]:
     if why:
         raise RuntimeError(why)
     elf = build(BOARD)
-    sec = _sections(elf)
+    sec = elf_sections(elf)
     figures: dict[str, float | int] = {
         "fw_qemu_text_bytes": sec[".isr_vector"] + sec[".text"] + sec.get(".ARM.exidx", 0),
     }
