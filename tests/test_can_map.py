@@ -8,6 +8,7 @@ from __future__ import annotations
 import ctypes
 import random
 import struct
+import time
 import uuid
 
 import can
@@ -18,6 +19,7 @@ from firmware import protocol as P
 from firmware.config import load_config, replace
 from firmware.hal.link import LinkError, open_link
 from tests.hil_sim.mcu_runner import build
+from tests.support import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -131,6 +133,14 @@ class CanCore:
         self.push(*M.encode_cmd(NODE, msg_type, seq, payload))
         return seq
 
+    def arm_and_drive(self, speed: int, setpoints: int) -> None:
+        """ARM, then `setpoints` fresh setpoints of `speed`, 10 ms apart."""
+        self.cmd(P.ARM)
+        self.run(1)
+        for _ in range(setpoints):
+            self.cmd(P.SETPOINT, P.setpoint_payload(speed, 0))
+            self.run(10)
+
     def run(self, ms: int) -> None:
         self.lib.tb_run_ms(ms)
         while self.lib.tb_tx_take(self.uart, len(self.uart)):
@@ -202,11 +212,7 @@ def test_core_stale_seq_over_can(core):
 
 
 def test_only_fresh_setpoints_feed_the_watchdog_over_can(core, lib):
-    core.cmd(P.ARM)
-    core.run(1)
-    for _ in range(20):
-        core.cmd(P.SETPOINT, P.setpoint_payload(300, 0))
-        core.run(10)
+    core.arm_and_drive(300, 20)
     assert core.state == ST_ARMED
     s = core.seq
     # 600 ms of everything but fresh setpoints: stale and duplicate ones, bad-DLC and other-node
@@ -226,11 +232,7 @@ def test_only_fresh_setpoints_feed_the_watchdog_over_can(core, lib):
 
 
 def test_bus_off_stops_the_motors_and_latches(core, lib):
-    core.cmd(P.ARM)
-    core.run(1)
-    for _ in range(30):
-        core.cmd(P.SETPOINT, P.setpoint_payload(500, 0))
-        core.run(10)
+    core.arm_and_drive(500, 30)
     assert lib.tb_out(0) != 0
     lib.tb_set_can_bus_off(True)                 # nothing passes while bus-off
     core.run(300)
@@ -355,12 +357,9 @@ def test_bus_off_error_frame_disconnects_and_reconnects(pair):
     link.poll()
     assert not link.connected and link.counters.io_errors == 1 and "bus-off" in link.last_error
     assert link.send_setpoint(0, 0) == -1
-    import time
-    deadline = time.monotonic() + 5
-    while not link.connected and time.monotonic() < deadline:
-        link.service(time.monotonic_ns())
-        time.sleep(0.005)
-    assert link.connected and link.counters.reconnects == 1
+    wait_until(lambda: link.service(time.monotonic_ns()) or link.connected, 5.0,
+               lambda: "no reconnect after bus-off: %r" % link.last_error)
+    assert link.counters.reconnects == 1
     assert [m.arbitration_id for m in drain(bus)][-1] == 0x028       # HELLO_REQUEST again
 
 
