@@ -14,7 +14,7 @@ from typing import Any
 
 from firmware.config import Config, load_config
 from firmware.gcs import GcsLink, VehiclePort, VehicleSnapshot
-from firmware.gcs.endpoint import mavutil
+from firmware.gcs.pymav import mavutil
 
 mav = mavutil.mavlink
 GCS_SYSID, GCS_COMPID = 255, 190

@@ -6,7 +6,7 @@ import time
 import pytest
 
 from firmware.gcs import GcsLink
-from firmware.gcs.endpoint import mavutil
+from firmware.gcs.pymav import mavutil
 from tests.test_gcs_support import VehicleDouble, gcs_config, mav, wait_until
 
 pytestmark = pytest.mark.timeout(60)

@@ -6,16 +6,10 @@ GcsError naming the URL.
 """
 from __future__ import annotations
 
-import os
 import re
 
-os.environ.setdefault("MAVLINK20", "1")      # before pymavlink loads a dialect: we speak MAVLink 2
-from pymavlink import mavutil                 # noqa: E402
-
-if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":   # imported earlier by someone else as v1
-    mavutil.set_dialect("common")
-
-from .errors import GcsError  # noqa: E402
+from .errors import GcsError
+from .pymav import mavutil
 
 NET_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
 UDP_CLIENT_TIMEOUT_S = 10     # udpin: stop sending to a ground station silent for this long

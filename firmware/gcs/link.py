@@ -4,14 +4,14 @@ Out: HEARTBEAT, SYS_STATUS and the MCU counters at 1 Hz, NAMED_VALUE_FLOAT at `[
 STATUSTEXT on state changes and faults. In: arm/disarm, mode changes, MANUAL_CONTROL, the parameter
 protocol. The loop is reached only through `VehiclePort` (firmware/gcs/port.py): the link reads its
 snapshot and calls its request methods from this thread, so the control tick never waits for the
-radio. docs/gcs.md documents every number.
+radio. Every timeout and rate runs on the injected `clock` (monotonic ns), so tests step it instead of
+sleeping. docs/gcs.md documents every number.
 """
 from __future__ import annotations
 
 import logging
 import math
 import os
-import select
 import threading
 import time
 from pathlib import Path
@@ -19,15 +19,17 @@ from typing import Any, Callable
 
 from firmware.config import Config
 
-from . import port as P
-from .endpoint import mavutil, open_endpoint, check_url
+from . import pymav
+from .endpoint import check_url, open_endpoint
 from .errors import GcsError  # noqa: F401  (raised by start(); re-exported)
 from .keyfile import load_key
 from .params import ParamStore
+from .port import (MAV_STATE_ACTIVE, MAV_STATE_STANDBY, MODE_BY_NUMBER, SENSORS_ALL, SYSTEM_STATUS,
+                   VehiclePort, VehicleSnapshot, sensor_health, state_number)
 from .signing import SignatureGuard
 
 log = logging.getLogger("firmware.gcs")
-mav = mavutil.mavlink
+mav = pymav.mavlink
 
 S = 1_000_000_000                    # ns per second
 POLL_S = 0.02                        # longest wait for input: housekeeping runs at least at 50 Hz
@@ -42,10 +44,16 @@ STATE_SEVERITY = {"FAULT": SEV_CRITICAL, "ESTOP": SEV_EMERGENCY, "LINE_LOST": SE
 
 
 class GcsLink:
-    """Start with `start()` (or `with GcsLink(...)`); `stop()` is safe to call twice."""
+    """Start with `start()` (or `with GcsLink(...)`); `stop()` is safe to call twice.
 
-    def __init__(self, cfg: Config, port: P.VehiclePort, overlay: str | Path | None = None) -> None:
+    `clock` returns monotonic nanoseconds; it drives every timeout and rate of the link (only
+    MAVLink signing and pymavlink's UDP client ageing use wall-clock time, as they must).
+    """
+
+    def __init__(self, cfg: Config, port: VehiclePort, overlay: str | Path | None = None,
+                 clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.cfg = cfg
+        self._clock = clock
         self.g = cfg.gcs
         self.port = port
         check_url(self.g.url)
@@ -62,8 +70,8 @@ class GcsLink:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._handlers: dict[str, Callable[[Any], None]] = {
-            "HEARTBEAT": self._on_heartbeat, "COMMAND_LONG": self._on_command_long,
-            "COMMAND_INT": self._on_command_int, "SET_MODE": self._on_set_mode,
+            "HEARTBEAT": self._on_heartbeat, "COMMAND_LONG": self._on_command,
+            "COMMAND_INT": self._on_command, "SET_MODE": self._on_set_mode,
             "MANUAL_CONTROL": self._on_manual, "PARAM_REQUEST_LIST": self._on_param_list,
             "PARAM_REQUEST_READ": self._on_param_read, "PARAM_SET": self._on_param_set,
             "SETUP_SIGNING": self._on_setup_signing, "MISSION_REQUEST_LIST": self._on_mission_list,
@@ -79,12 +87,20 @@ class GcsLink:
         if not self.g.enabled:
             log.info("gcs link: off ([gcs] enabled = false)")
             return self
-        self._conn = open_endpoint(self.g.url, self.g.baud, self.sysid, self.compid)
-        if self.key is not None:
-            self._guard = SignatureGuard(self._conn, self.key)
+        self.open()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="gcs-link", daemon=True)
         self._thread.start()
+        return self
+
+    def open(self) -> "GcsLink":
+        """Open the endpoint and start the schedule without a thread: the caller runs `poll()`.
+        (`start()` does this and polls in the link thread; tests poll themselves with a fake clock.)"""
+        if self._conn is None:
+            self._conn = open_endpoint(self.g.url, self.g.baud, self.sysid, self.compid)
+            if self.key is not None:
+                self._guard = SignatureGuard(self._conn, self.key)
+            self._reset_state(self._clock())
         return self
 
     def stop(self, timeout: float = 2.0) -> None:
@@ -112,11 +128,7 @@ class GcsLink:
     @property
     def local_address(self) -> tuple[str, int] | None:
         """The bound UDP/TCP address (tests bind port 0 and ask)."""
-        sock = getattr(self._conn, "listen", None) or getattr(self._conn, "port", None)
-        try:
-            return sock.getsockname() if sock is not None and hasattr(sock, "getsockname") else None
-        except OSError:
-            return None
+        return pymav.local_address(self._conn)
 
     def stats(self) -> dict[str, int]:
         """Counters (a copy; safe from any thread): refused frames, commands, timeouts, failsafes."""
@@ -128,15 +140,21 @@ class GcsLink:
 
     # ---- the thread ------------------------------------------------------------------------------
 
-    def _run(self) -> None:
-        _default_scheduler()
-        now = time.monotonic_ns()
+    def poll(self, wait_s: float = POLL_S) -> None:
+        """One pass of the link thread: take the input arriving within `wait_s` (less when a send
+        is due sooner), then send what is due and check the timeouts."""
+        due_in_s = max(0, min(self._hb_due, self._tel_due) - self._clock()) / S
+        self._receive(min(wait_s, due_in_s))
+        self._housekeeping(self._clock())
+
+    def _reset_state(self, now: int) -> None:
+        """The link's state at open: every send due now, the ground station's silence counted from now."""
         self._t0 = now
         self._hb_due = self._tel_due = now
         self._tel_period = int(S / self.g.telemetry_hz)
-        self._snap = P.VehicleSnapshot()
+        self._snap = VehicleSnapshot()
         self._snap_at = 0
-        self._reported: P.VehicleSnapshot | None = None
+        self._reported: VehicleSnapshot | None = None
         self._gcs_seen_ns = now                # silence is counted from start: see docs/gcs.md
         self._gcs_present = False
         self._gcs_check_at_boot = True         # no GCS within timeout_s of start counts as a loss
@@ -147,11 +165,12 @@ class GcsLink:
         self._text_id = 0
         self._said_live_only = False
         self._bad_logged = 0
+
+    def _run(self) -> None:
+        _default_scheduler()
         while not self._stop.is_set():
             try:
-                wait = min(POLL_S, max(0, min(self._hb_due, self._tel_due) - time.monotonic_ns()) / S)
-                self._receive(wait)
-                self._housekeeping(time.monotonic_ns())
+                self.poll()
             except OSError:     # the endpoint failed (serial radio unplugged …): counted, retried
                 self.counters["io_errors"] += 1
                 if self.counters["io_errors"] in (1, 10, 100, 1000):
@@ -164,90 +183,74 @@ class GcsLink:
 
     # ---- input -----------------------------------------------------------------------------------
 
-    def _receive(self, wait: float) -> None:
+    def _receive(self, wait_s: float) -> None:
         conn = self._conn
-        sock = getattr(conn, "port", None)
-        try:
-            ready, _, _ = select.select([conn.fd if conn.fd is not None else sock], [], [], wait)
-        except (OSError, ValueError, TypeError):
-            time.sleep(wait)
+        if not pymav.wait_readable(conn, wait_s):
             return
-        if not ready:
-            return
-        if isinstance(conn, mavutil.mavudp):
-            for _ in range(MAX_DATAGRAMS):
-                try:
-                    data, addr = sock.recvfrom(65535)
-                except (BlockingIOError, InterruptedError):
-                    return
-                except OSError:       # ICMP port unreachable from a vanished client, etc.
-                    return
-                self.counters["rx_datagrams"] += 1
-                self.counters["rx_bytes"] += len(data)
-                msgs = self._parse(data, datagram=True)
-                if msgs and conn.udp_server:
-                    # only a peer that sent a valid (and, with a key, signed) frame gets telemetry
-                    conn.clients.add(addr)
-                    conn.clients_last_alive[addr] = time.time()
-                for m in msgs:
-                    self._dispatch(m)
+        if pymav.is_udp(conn):
+            self._receive_datagrams(conn)
         else:
-            was_connected = _tcp_connected(conn)
-            data = conn.recv(4096)
-            if data:
-                self.counters["rx_bytes"] += len(data)
-                for m in self._parse(data if isinstance(data, (bytes, bytearray)) else data.encode(),
-                                     datagram=False):
-                    self._dispatch(m)
-            elif was_connected:
-                # readable but empty: the TCP peer closed. pymavlink would report "" forever
-                # (a busy loop); drop the socket so tcpin listens again and tcp reconnects
-                self.counters["tcp_disconnects"] += 1
-                self._reset_parser()
-                conn.port.close()
-                conn.port = None
-                if isinstance(conn, mavutil.mavtcpin):
-                    conn.fd = conn.listen.fileno()
+            self._receive_stream(conn)
+
+    def _receive_datagrams(self, conn: Any) -> None:
+        sock = pymav.udp_socket(conn)
+        for _ in range(MAX_DATAGRAMS):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except OSError:       # nothing left, or ICMP port unreachable from a vanished client
+                return
+            self.counters["rx_datagrams"] += 1
+            self.counters["rx_bytes"] += len(data)
+            msgs = self._parse(data, datagram=True)
+            if msgs:
+                # only a peer that sent a valid (and, with a key, signed) frame gets telemetry
+                pymav.add_udp_peer(conn, addr)
+            for m in msgs:
+                self._dispatch(m)
+
+    def _receive_stream(self, conn: Any) -> None:
+        was_connected = pymav.tcp_connected(conn)
+        data = conn.recv(4096)
+        if data:
+            self.counters["rx_bytes"] += len(data)
+            for m in self._parse(data if isinstance(data, (bytes, bytearray)) else data.encode(),
+                                 datagram=False):
+                self._dispatch(m)
+        elif was_connected:
+            # readable but empty: the TCP peer closed; tcpin listens again, tcp waits
+            self.counters["tcp_disconnects"] += 1
+            pymav.reset_parser(conn.mav)
+            pymav.drop_tcp_peer(conn)
 
     def _parse(self, data: bytes, datagram: bool) -> list[Any]:
         """Whole messages in `data`; BAD_DATA and parser exceptions are counted, never raised."""
-        m_ = self._conn.mav
+        parser = self._conn.mav
         out: list[Any] = []
         resyncs = 0
         try:
-            m = m_.parse_char(data)
+            m = parser.parse_char(data)
             while m is not None:
                 if m.get_type() == "BAD_DATA":
                     reason = str(getattr(m, "reason", ""))
                     if "signature" not in reason:                # those the guard counts
                         self.counters["rx_bad_data"] += 1
                         if reason != "Bad prefix" and len(m.data) > 1 and resyncs < MAX_RESYNC:
-                            # a false start byte took the next bytes as its frame: scan again
-                            # from the byte after it, so a real frame behind noise is not lost
-                            # (bounded, so a stream of 0xFD costs a few extra parses, not one per byte)
+                            # a real frame may hide behind a false start byte (bounded, so a
+                            # stream of 0xFD costs a few extra parses, not one per byte)
                             resyncs += 1
-                            m_.buf = bytearray(m.data[1:]) + m_.buf[m_.buf_index:]
-                            m_.buf_index = 0
-                            m_.expected_length = mav.HEADER_LEN_V1 + 2
+                            pymav.rescan_after(parser, m)
                 else:
                     out.append(m)
-                m = m_.parse_char(b"")
+                m = parser.parse_char(b"")
         except Exception:             # MAVError, struct.error on hostile lengths …
             self.counters["rx_bad_data"] += 1
-            self._reset_parser()
-        if datagram and m_.buf_len():
+            pymav.reset_parser(parser)
+        if datagram and parser.buf_len():
             # MAVLink never splits a frame across datagrams: a tail is a truncated frame, and
             # keeping it would swallow the start of the next datagram
             self.counters["rx_truncated"] += 1
-            self._reset_parser()
+            pymav.reset_parser(parser)
         return out
-
-    def _reset_parser(self) -> None:
-        m_ = self._conn.mav
-        m_.buf = bytearray()
-        m_.buf_index = 0
-        m_.expected_length = mav.HEADER_LEN_V1 + 2
-        m_.have_prefix_error = False
 
     def _dispatch(self, m: Any) -> None:
         if m.get_srcSystem() == self.sysid and m.get_srcComponent() == self.compid:
@@ -256,7 +259,8 @@ class GcsLink:
         handler = self._handlers.get(m.get_type())
         if handler is not None:
             try:
-                handler(m)
+                if self._for_us(m):
+                    handler(m)
             except Exception:   # one bad message must not cost the others in the datagram
                 self._internal_error()
 
@@ -266,13 +270,19 @@ class GcsLink:
             self._bad_logged += 1
             log.exception("gcs link: error in the link thread (counted)")
 
-    def _for_us(self, system: int, component: int | None = None) -> bool:
+    def _for_us(self, m: Any) -> bool:
+        """Addressed to our system (or broadcast 0) and, where the message names one, component
+        (or 0). MANUAL_CONTROL names its system `target`; HEARTBEAT is addressed to no one."""
+        system = getattr(m, "target_system", getattr(m, "target", None))
+        if system is None:
+            return True
+        component = getattr(m, "target_component", None)
         return system in (0, self.sysid) and (component is None or component in (0, self.compid))
 
     def _on_heartbeat(self, m: Any) -> None:
         if m.type != mav.MAV_TYPE_GCS:
             return
-        self._gcs_seen_ns = time.monotonic_ns()
+        self._gcs_seen_ns = self._clock()
         if not self._gcs_present:
             self._gcs_present = True
             if self._failsafe_latched:
@@ -280,22 +290,16 @@ class GcsLink:
 
     # commands
 
-    def _on_command_long(self, m: Any) -> None:
-        if self._for_us(m.target_system, m.target_component):
-            self._command(m, m.command, (m.param1, m.param2, m.param3, m.param4))
-
-    def _on_command_int(self, m: Any) -> None:
-        if self._for_us(m.target_system, m.target_component):
-            self._command(m, m.command, (m.param1, m.param2, m.param3, m.param4))
-
     def _on_set_mode(self, m: Any) -> None:
         # the legacy SET_MODE message: ArduPilot answers it with a COMMAND_ACK for command 11
-        if self._for_us(m.target_system):
-            result, why = self._set_mode(m.custom_mode)
-            self._ack(m, mav.MAVLINK_MSG_ID_SET_MODE, result, why, "mode change")
+        result, why = self._set_mode(m.custom_mode)
+        self._ack(m, mav.MAVLINK_MSG_ID_SET_MODE, result, why, "mode change")
 
-    def _command(self, m: Any, cmd: int, p: tuple[float, ...]) -> None:
+    def _on_command(self, m: Any) -> None:
+        """COMMAND_LONG and COMMAND_INT alike: the commands we take use only param1..param4,
+        floats in both."""
         self.counters["commands"] += 1
+        cmd, p = m.command, (m.param1, m.param2, m.param3, m.param4)
         why = ""
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             what = "arm" if p[0] == 1 else "disarm"
@@ -321,7 +325,7 @@ class GcsLink:
         self._ack(m, cmd, result, why, what)
 
     def _set_mode(self, number: int | None) -> tuple[int, str]:
-        name = P.MODE_NAMES.get(number) if number is not None else None
+        name = MODE_BY_NUMBER.get(number) if number is not None else None
         if name is None:
             return mav.MAV_RESULT_DENIED, f"unknown mode {number} (HOLD 4, FOLLOW_LINE 10, MANUAL 0)"
         ok, why = self.port.request_mode(name)
@@ -339,9 +343,7 @@ class GcsLink:
     # manual control
 
     def _on_manual(self, m: Any) -> None:
-        if not self._for_us(m.target):
-            return
-        now = time.monotonic_ns()
+        now = self._clock()
         speed = max(-1.0, min(1.0, m.x / 1000.0))
         steer = max(-1.0, min(1.0, m.y / 1000.0))
         self.port.manual_input(speed, steer, now)
@@ -352,13 +354,10 @@ class GcsLink:
     # parameters
 
     def _on_param_list(self, m: Any) -> None:
-        if self._for_us(m.target_system, m.target_component):
-            for i in range(len(self.params)):
-                self._send_param(i)
+        for i in range(len(self.params)):
+            self._send_param(i)
 
     def _on_param_read(self, m: Any) -> None:
-        if not self._for_us(m.target_system, m.target_component):
-            return
         i = m.param_index if m.param_index >= 0 else self.params.index_of(_pid(m.param_id))
         if i is None or i >= len(self.params):
             self._text(SEV_INFO, f"no parameter {_pid(m.param_id) or m.param_index}")
@@ -366,8 +365,6 @@ class GcsLink:
         self._send_param(i)
 
     def _on_param_set(self, m: Any) -> None:
-        if not self._for_us(m.target_system, m.target_component):
-            return
         pid = _pid(m.param_id)
         i = self.params.index_of(pid)
         if i is None:
@@ -391,13 +388,11 @@ class GcsLink:
 
     def _on_mission_list(self, m: Any) -> None:
         # no missions, fences or rally points: say so at once, or QGC retries and warns on connect
-        if self._for_us(m.target_system, m.target_component):
-            self._conn.mav.mission_count_send(m.get_srcSystem(), m.get_srcComponent(), 0,
-                                              getattr(m, "mission_type", 0))
+        self._conn.mav.mission_count_send(m.get_srcSystem(), m.get_srcComponent(), 0,
+                                          getattr(m, "mission_type", 0))
 
     def _on_setup_signing(self, m: Any) -> None:
-        if self._for_us(m.target_system, m.target_component):
-            self._notice("setup", SEV_WARNING, "SETUP_SIGNING ignored: the key comes from [gcs] key_file")
+        self._notice("setup", SEV_WARNING, "SETUP_SIGNING ignored: the key comes from [gcs] key_file")
 
     # ---- output ----------------------------------------------------------------------------------
 
@@ -431,12 +426,12 @@ class GcsLink:
             self.port.gcs_failsafe(self.g.failsafe_action)
             self._text(SEV_CRITICAL, f"GCS lost for {self.g.timeout_s} s: failsafe {self.g.failsafe_action}")
 
-    def _report_changes(self, s: P.VehicleSnapshot) -> None:
+    def _report_changes(self, s: VehicleSnapshot) -> None:
         old = self._reported
         self._reported = s
         if old is None:
             self._text(SEV_INFO, f"AINS state {s.state}, {'armed' if s.armed else 'disarmed'}")
-            old = P.VehicleSnapshot(state=s.state, armed=s.armed)
+            old = VehicleSnapshot(state=s.state, armed=s.armed)
         if s.state != old.state:
             self._text(STATE_SEVERITY.get(s.state, SEV_INFO), f"state {old.state} -> {s.state}")
         if s.armed != old.armed:
@@ -453,14 +448,14 @@ class GcsLink:
         if s.mcu_faults != old.mcu_faults and s.mcu_faults & ~old.mcu_faults:
             self._text(SEV_CRITICAL, f"MCU fault bits 0x{s.mcu_faults:04x}")
 
-    def _send_slow(self, s: P.VehicleSnapshot, now: int) -> None:
+    def _send_slow(self, s: VehicleSnapshot, now: int) -> None:
         c = self._conn.mav
         base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if s.armed else 0)
-        status = P.SYSTEM_STATUS.get(s.state, P.MAV_STATE_ACTIVE if s.armed else P.MAV_STATE_STANDBY)
+        status = SYSTEM_STATUS.get(s.state, MAV_STATE_ACTIVE if s.armed else MAV_STATE_STANDBY)
         c.heartbeat_send(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_GENERIC, base,
-                         P.state_number(s.state), status)
+                         state_number(s.state), status)
         st = self.stats()
-        c.sys_status_send(P.SENSORS_ALL, P.SENSORS_ALL, P.sensor_health(s), 0,
+        c.sys_status_send(SENSORS_ALL, SENSORS_ALL, sensor_health(s), 0,
                           _u16(s.battery_mv) if s.battery_mv > 0 else 65535, -1, -1, 0,
                           _u16(st["rx_bad_data"] + st["rx_truncated"]), _u16(s.mcu_crc_errors),
                           _u16(s.mcu_length_errors), _u16(s.mcu_unknown_types), _u16(s.mcu_watchdog_trips))
@@ -474,7 +469,7 @@ class GcsLink:
                             ("SIG_REPLAY", st["replay_refused"])):
             c.named_value_int_send(t, name.encode(), _i32(value))
 
-    def _send_fast(self, s: P.VehicleSnapshot, now: int) -> None:
+    def _send_fast(self, s: VehicleSnapshot, now: int) -> None:
         c, t = self._conn.mav, self._boot_ms(now)
         for name, value in (("LINE_ANG", s.line_angle_deg), ("STEER", s.steering_deg),
                             ("CURV", s.curvature), ("SPEED", s.speed_m_s),
@@ -502,18 +497,13 @@ class GcsLink:
             self._conn.mav.statustext_send(severity, chunk, self._text_id, seq)
 
     def _notice(self, key: str, severity: int, text: str) -> None:
-        now = time.monotonic_ns()
+        now = self._clock()
         if now - self._notice_at.get(key, -NOTICE_PERIOD_NS) >= NOTICE_PERIOD_NS:
             self._notice_at[key] = now
             self._text(severity, text)
 
     def _boot_ms(self, now: int) -> int:
         return ((now - self._t0) // 1_000_000) & 0xFFFFFFFF
-
-
-def _tcp_connected(conn: Any) -> bool:
-    return (isinstance(conn, (mavutil.mavtcp, mavutil.mavtcpin)) and conn.port is not None
-            and conn.fd == conn.port.fileno())
 
 
 def _default_scheduler() -> None:

@@ -7,11 +7,8 @@ layout the line editor does not handle (dotted keys, inline tables): correct fir
 """
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 import tomllib
-from pathlib import Path
 from typing import Any, Mapping
 
 _HEADER = re.compile(r"^\s*\[([^\[\]]+)\]\s*(#.*)?$")
@@ -128,19 +125,3 @@ def set_keys(text: str, changes: Mapping[str, Any]) -> str:
         node[key] = value
     return "# written by the ground-station link (firmware/gcs); comments could not be kept\n" + _dump(data)
 
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write via a temp file in the same directory + rename, so a crash leaves old or new, never half."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise

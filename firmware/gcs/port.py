@@ -75,7 +75,7 @@ class VehiclePort(Protocol):
 # Rover's for the nearest mode, so MAVProxy and MAVExplorer name them (`mode HOLD`, `mode MANUAL`,
 # `mode AUTO` = FOLLOW_LINE) without a custom mode table.
 MODE_NUMBERS: dict[str, int] = {"MANUAL": 0, "HOLD": 4, "FOLLOW_LINE": 10}
-MODE_NAMES: dict[int, str] = {n: name for name, n in MODE_NUMBERS.items()}
+MODE_BY_NUMBER: dict[int, str] = {n: name for name, n in MODE_NUMBERS.items()}   # custom mode -> name
 
 # Vehicle states (HEARTBEAT.custom_mode): the names of firmware/vehicle_state.py. A state that is
 # what a mode does shares the mode's number, so MAVProxy's prompt reads HOLD / AUTO / MANUAL.

@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import time
 
+from .pymav import replace_signature_check
+
 SIGNING_EPOCH = 1420070400          # 2015-01-01T00:00:00Z
 NEW_STREAM_SLACK = 60 * 100_000     # a new stream may start up to 60 s (in 10 µs units) behind us
 RADIO_STATUS = 109                  # the one message accepted unsigned: radios cannot sign it
@@ -34,7 +36,7 @@ class SignatureGuard:
         self._mav = conn.mav
         conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=self._allow_unsigned,
                            initial_timestamp=signing_now(), link_id=link_id)
-        self._mav.check_signature = self._check   # instance attribute: pymavlink's decode() calls it
+        replace_signature_check(conn, self._check)
 
     def _check(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
         signing = self._mav.signing
