@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import socket
 import threading
-import time
 
 import pytest
 
@@ -109,16 +108,16 @@ def test_a_ground_station_arms_holds_retunes_drives_and_finishes_the_simulated_v
         gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_HOLD)
         assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
         assert wait_until(lambda: run.speed() < 0.005, timeout=30), run.speed()     # HOLD stops it
-        held = run.distance()
-        time.sleep(1.0)
+        held, t_held = run.distance(), run.world.t_s
+        assert wait_until(lambda: run.world.t_s > t_held + 1.0, timeout=30)         # 1 s simulated
         assert abs(run.distance() - held) < 0.005 and run.is_alive()                # and it stays
 
         gcs.command(mav.MAV_CMD_DO_SET_MODE, 1, MODE_MANUAL)
         assert gcs.ack(mav.MAV_CMD_DO_SET_MODE).result == mav.MAV_RESULT_ACCEPTED
-        end = time.monotonic() + 30
-        while run.speed() < 0.3 and time.monotonic() < end:                       # full stick ahead
+        def stick() -> bool:                                                      # full stick ahead, 20 Hz
             gcs.m.mav.manual_control_send(1, 1000, 0, 0, 0, 0)
-            time.sleep(0.05)
+            return run.speed() >= 0.3
+        wait_until(stick, timeout=30, step=0.05)
         assert 0.3 <= run.speed() <= 0.56, run.speed()   # [gcs] manual_speed_m_s 0.5 at full stick
         assert wait_until(lambda: run.speed() < 0.005, timeout=30), run.speed()     # stick quiet: stop
         assert gcs.text(lambda t: "MANUAL_CONTROL timeout" in t, 10) is not None, gcs.texts

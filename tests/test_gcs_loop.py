@@ -96,11 +96,12 @@ def test_ground_station_arms_holds_follows_and_disarms_the_real_loop(vehicle):
     assert hb_state(gcs, "MANUAL", True, 10) is not None, gcs.texts
     assert loop.speed_mm_s == 0                       # no stick input yet: standing
     seen = set()
-    for _ in range(40):                               # 2 s of stick at 20 Hz: 60 % ahead, 50 % right
+
+    def stick() -> bool:                              # 60 % ahead, 50 % right, at 20 Hz (the step)
         gcs.m.mav.manual_control_send(1, 600, 500, 0, 0, 0)
         seen.add((loop.speed_mm_s, loop.curv_per_km))
-        time.sleep(0.05)
-    assert (300, -1000) in seen, seen     # right turn: negative curvature (docs/protocol.md)
+        return (300, -1000) in seen
+    assert wait_until(stick, timeout=5, step=0.05), seen   # right turn: negative curvature (docs/protocol.md)
     assert gcs.recv("NAMED_VALUE_FLOAT", lambda m: m.name == "SPEED" and abs(m.value - 0.3) < 1e-3, 5)
     # the stick goes quiet: within manual_timeout_s (0.5 s) the loop commands zero, still armed
     quiet = time.monotonic()

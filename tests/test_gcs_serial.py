@@ -58,11 +58,12 @@ def test_serial_link_with_split_frames_and_junk():
             assert hb is not None and hb.type == mav.MAV_TYPE_GROUND_ROVER
             arm = peer.frame(peer.mav.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
                                                           1, 0, 0, 0, 0, 0, 0))
-            # junk, then the ARM frame split in three writes with pauses (several reads apart)
-            peer.write(b"\x00\x13junk\xfd\x05")
-            for part in (arm[:5], arm[5:17], arm[17:]):
+            # junk, then the ARM frame split in three writes, each read by the link before the next
+            sent = link.stats()["rx_bytes"]
+            for part in (b"\x00\x13junk\xfd\x05", arm[:5], arm[5:17], arm[17:]):
                 peer.write(part)
-                time.sleep(0.05)
+                sent += len(part)
+                assert wait_until(lambda: link.stats()["rx_bytes"] >= sent), link.stats()
             ack = peer.read_until("COMMAND_ACK", lambda m: m.command == mav.MAV_CMD_COMPONENT_ARM_DISARM)
             assert ack is not None and ack.result == mav.MAV_RESULT_ACCEPTED
             assert wait_until(lambda: vehicle.armed)
@@ -78,5 +79,6 @@ def test_radio_gone_is_counted_and_the_thread_lives():
         assert peer.read_until("HEARTBEAT") is not None
         peer.close()                                  # the radio side of the pty disappears
         assert wait_until(lambda: link.stats()["io_errors"] >= 1, timeout=5), link.stats()
-        time.sleep(0.5)
+        # the thread lives on and retries (at 5 Hz)
+        assert wait_until(lambda: link.stats()["io_errors"] >= 3, timeout=5), link.stats()
         assert link.alive and link.stats()["internal_errors"] == 0

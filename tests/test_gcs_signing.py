@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import hashlib
-import time
 
 import pytest
 
@@ -111,5 +110,6 @@ def test_unsigned_telemetry_peers_get_nothing(signed):
     gcs = client()
     for _ in range(3):
         gcs.heartbeat()
-        time.sleep(0.1)
+    assert wait_until(lambda: link.stats()["unsigned_refused"] >= 3)
+    # the link sends a HEARTBEAT every second: none in 1.5 s reaches the unsigned peer
     assert gcs.recv("HEARTBEAT", timeout=1.5) is None

@@ -1,8 +1,10 @@
-"""Shared pieces of the ground-station tests: a vehicle double for the loop and a pymavlink GCS.
+"""Shared pieces of the ground-station tests: a vehicle double for the loop, a pymavlink GCS, a fake
+clock and the waits.
 
 The double stands in for firmware/loop.py only; the MAVLink side (sockets, pymavlink on both ends,
 MAVProxy) is real. The one test here checks the double keeps to the VehiclePort interface, so the
-other tests exercise the interface the loop will implement and not an invented one.
+other tests exercise the interface the loop will implement and not an invented one. (These are
+fixtures shared by the tests/test_gcs_*.py files; they stay here rather than in tests/conftest.py.)
 """
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ import inspect
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from firmware.config import Config, load_config
 from firmware.gcs import GcsLink, VehiclePort, VehicleSnapshot
@@ -18,19 +20,35 @@ from firmware.gcs.pymav import mavutil
 
 mav = mavutil.mavlink
 GCS_SYSID, GCS_COMPID = 255, 190
+S = 1_000_000_000
+
+
+class FakeClock:
+    """Monotonic nanoseconds that move only when the test says (`GcsLink(clock=...)`)."""
+
+    def __init__(self, start_ns: int = 1000 * S) -> None:
+        self.ns = start_ns
+
+    def __call__(self) -> int:
+        return self.ns
+
+    def advance(self, seconds: float) -> int:
+        self.ns += round(seconds * S)
+        return self.ns
 
 
 class VehicleDouble:
     """Implements VehiclePort like the loop will: a lock-protected state, requests recorded."""
 
-    def __init__(self, state: str = "READY") -> None:
+    def __init__(self, state: str = "READY", clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.lock = threading.Lock()
+        self.clock = clock             # stamps the failsafe calls (the link's clock in clocked tests)
         self.state, self.armed, self.mode = state, False, "HOLD"
         self.arm_refusal = ""          # non-empty: request_arm refuses with this reason
         self.calls: list[tuple[Any, ...]] = []
         self.manual: list[tuple[float, float, int]] = []
         self.params: list[tuple[dict[str, Any], Config]] = []
-        self.failsafes: list[tuple[str, float]] = []
+        self.failsafes: list[tuple[str, int]] = []    # (action, clock ns when called)
         self.faults: tuple[str, ...] = ()
 
     def snapshot(self) -> VehicleSnapshot:
@@ -71,7 +89,7 @@ class VehicleDouble:
 
     def gcs_failsafe(self, action: str) -> None:
         with self.lock:
-            self.failsafes.append((action, time.monotonic()))
+            self.failsafes.append((action, self.clock()))
             self.mode = self.state = "HOLD"
 
     def count(self, name: str) -> int:
@@ -143,6 +161,14 @@ class Gcs:
             if m is not None:
                 self._note(m)
 
+    def pending(self) -> list[Any]:
+        """Every message already arrived (loopback UDP delivers within the sender's call)."""
+        out = []
+        while (m := self.m.recv_match(blocking=False)) is not None:
+            self._note(m)
+            out.append(m)
+        return out
+
     def _note(self, m: Any) -> None:
         if m.get_type() != "STATUSTEXT":
             return
@@ -179,12 +205,24 @@ class Gcs:
 
 
 def wait_until(pred, timeout: float = 5.0, step: float = 0.02) -> bool:
+    """Poll `pred` every `step` s until it holds (True) or `timeout` s of real time pass (False)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if pred():
             return True
         time.sleep(step)
     return bool(pred())
+
+
+def poll_until(link: GcsLink, pred, timeout: float = 5.0) -> bool:
+    """Run a thread-less link (`GcsLink.open()`) pass by pass until `pred` holds (True) or `timeout`
+    s of real time pass (False). Its clock does not move: only the input it reads changes it."""
+    end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() >= end:
+            return False
+        link.poll(0.01)
+    return True
 
 
 def test_double_implements_the_vehicle_port() -> None:

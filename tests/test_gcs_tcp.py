@@ -34,6 +34,6 @@ def test_tcpin_serves_one_gcs_after_another(tmp_path):
         # after the last disconnect the thread idles instead of spinning on the closed socket
         clock = time.pthread_getcpuclockid(link._thread.ident)
         cpu0 = time.clock_gettime(clock)
-        time.sleep(1.0)
+        time.sleep(1.0)             # a measuring window, not a wait: CPU time over one real second
         assert time.clock_gettime(clock) - cpu0 < 0.2
         assert vehicle.count("arm") == 2 and link.stats()["internal_errors"] == 0
