@@ -265,8 +265,8 @@ def test_link_thread_leaves_real_time_priority_to_the_loop(tmp_path):
             return
         link = GcsLink(cfg, VehicleDouble(), overlay=overlay).start()
         try:
-            assert wait_until(lambda: link._thread.native_id is not None)
-            tid = link._thread.native_id
+            assert wait_until(lambda: link.thread.native_id is not None)
+            tid = link.thread.native_id
             wait_until(lambda: os.sched_getscheduler(tid) == os.SCHED_OTHER)   # its first act
             result["loop"] = os.sched_getscheduler(0)
             result["link"] = os.sched_getscheduler(tid)

@@ -32,7 +32,7 @@ def test_tcpin_serves_one_gcs_after_another(tmp_path):
             c.close()
             assert wait_until(lambda: link.stats()["tcp_disconnects"] == round_ + 1)
         # after the last disconnect the thread idles instead of spinning on the closed socket
-        clock = time.pthread_getcpuclockid(link._thread.ident)
+        clock = time.pthread_getcpuclockid(link.thread.ident)
         cpu0 = time.clock_gettime(clock)
         time.sleep(1.0)             # a measuring window, not a wait: CPU time over one real second
         assert time.clock_gettime(clock) - cpu0 < 0.2

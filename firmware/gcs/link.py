@@ -24,9 +24,10 @@ from .endpoint import check_url, open_endpoint
 from .errors import GcsError  # noqa: F401  (raised by start(); re-exported)
 from .keyfile import load_key
 from .params import ParamStore
-from .port import (MAV_STATE_ACTIVE, MAV_STATE_STANDBY, MODE_BY_NUMBER, SENSORS_ALL, SYSTEM_STATUS,
-                   VehiclePort, VehicleSnapshot, sensor_health, state_number)
+from . import telemetry
+from .port import MODE_BY_NUMBER, VehiclePort, VehicleSnapshot
 from .signing import SignatureGuard
+from .telemetry import SEV_CRITICAL, SEV_INFO, SEV_NOTICE, SEV_WARNING, StatusText
 
 log = logging.getLogger("firmware.gcs")
 mav = pymav.mavlink
@@ -37,10 +38,6 @@ SNAPSHOT_MIN_NS = 10_000_000         # read the loop's snapshot at most every 10
 MAX_RESYNC = 4                       # rescans after a bad frame per read (see _parse)
 MAX_DATAGRAMS = 64                   # per wake-up, so a flood cannot starve the telemetry schedule
 NOTICE_PERIOD_NS = 5 * S             # repeated warnings (unsigned frames) at most this often
-STATUSTEXT_LEN = 50
-
-SEV_EMERGENCY, SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 0, 2, 4, 5, 6
-STATE_SEVERITY = {"FAULT": SEV_CRITICAL, "ESTOP": SEV_EMERGENCY, "LINE_LOST": SEV_WARNING}
 
 
 class GcsLink:
@@ -126,6 +123,11 @@ class GcsLink:
         return self._thread is not None and self._thread.is_alive()
 
     @property
+    def thread(self) -> threading.Thread | None:
+        """The link thread while started (tests and the bench read its ids for CPU and policy)."""
+        return self._thread
+
+    @property
     def local_address(self) -> tuple[str, int] | None:
         """The bound UDP/TCP address (tests bind port 0 and ask)."""
         return pymav.local_address(self._conn)
@@ -154,7 +156,7 @@ class GcsLink:
         self._tel_period = int(S / self.g.telemetry_hz)
         self._snap = VehicleSnapshot()
         self._snap_at = 0
-        self._reported: VehicleSnapshot | None = None
+        self._snap_told = False                # the first snapshot read is told whole
         self._gcs_seen_ns = now                # silence is counted from start: see docs/gcs.md
         self._gcs_present = False
         self._gcs_check_at_boot = True         # no GCS within timeout_s of start counts as a loss
@@ -162,7 +164,7 @@ class GcsLink:
         self._manual_at = 0
         self._manual_active = False
         self._notice_at: dict[str, int] = {}
-        self._text_id = 0
+        self._status_text = StatusText()
         self._said_live_only = False
         self._bad_logged = 0
 
@@ -318,7 +320,7 @@ class GcsLink:
         elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
                 cmd == mav.MAV_CMD_REQUEST_MESSAGE and _whole(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION):
             what = "request"
-            self._send_autopilot_version()
+            telemetry.send_autopilot_version(self._conn.mav)
             result = mav.MAV_RESULT_ACCEPTED
         else:
             what, result = "command", mav.MAV_RESULT_UNSUPPORTED
@@ -398,14 +400,15 @@ class GcsLink:
 
     def _housekeeping(self, now: int) -> None:
         if now - self._snap_at >= SNAPSHOT_MIN_NS:
-            self._snap = self.port.snapshot()
-            self._snap_at = now
-            self._report_changes(self._snap)
+            old = self._snap if self._snap_told else None
+            self._snap, self._snap_at, self._snap_told = self.port.snapshot(), now, True
+            for severity, text in telemetry.status_changes(old, self._snap):
+                self._text(severity, text)
         if now >= self._hb_due:
-            self._send_slow(self._snap, now)
+            telemetry.send_slow(self._conn.mav, self._snap, self.stats(), self._boot_ms(now))
             self._hb_due = max(self._hb_due + S, now + S // 2)
         if now >= self._tel_due:
-            self._send_fast(self._snap, now)
+            telemetry.send_fast(self._conn.mav, self._snap, self._boot_ms(now))
             self._tel_due = max(self._tel_due + self._tel_period, now + self._tel_period // 2)
         if self._manual_active and now - self._manual_at > self.g.manual_timeout_s * S:
             self._manual_active = False
@@ -426,75 +429,8 @@ class GcsLink:
             self.port.gcs_failsafe(self.g.failsafe_action)
             self._text(SEV_CRITICAL, f"GCS lost for {self.g.timeout_s} s: failsafe {self.g.failsafe_action}")
 
-    def _report_changes(self, s: VehicleSnapshot) -> None:
-        old = self._reported
-        self._reported = s
-        if old is None:
-            self._text(SEV_INFO, f"AINS state {s.state}, {'armed' if s.armed else 'disarmed'}")
-            old = VehicleSnapshot(state=s.state, armed=s.armed)
-        if s.state != old.state:
-            self._text(STATE_SEVERITY.get(s.state, SEV_INFO), f"state {old.state} -> {s.state}")
-        if s.armed != old.armed:
-            self._text(SEV_NOTICE, "armed" if s.armed else "disarmed")
-        if s.faults != old.faults:
-            for f in s.faults:
-                if f not in old.faults:
-                    self._text(SEV_CRITICAL, f"fault: {f}")
-            for f in old.faults:
-                if f not in s.faults:
-                    self._text(SEV_INFO, f"fault cleared: {f}")
-        if s.mission_text != old.mission_text and s.mission_text:
-            self._text(SEV_CRITICAL if "FAULT" in s.mission_text else SEV_INFO, s.mission_text)
-        if s.mcu_faults != old.mcu_faults and s.mcu_faults & ~old.mcu_faults:
-            self._text(SEV_CRITICAL, f"MCU fault bits 0x{s.mcu_faults:04x}")
-
-    def _send_slow(self, s: VehicleSnapshot, now: int) -> None:
-        c = self._conn.mav
-        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if s.armed else 0)
-        status = SYSTEM_STATUS.get(s.state, MAV_STATE_ACTIVE if s.armed else MAV_STATE_STANDBY)
-        c.heartbeat_send(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_GENERIC, base,
-                         state_number(s.state), status)
-        st = self.stats()
-        c.sys_status_send(SENSORS_ALL, SENSORS_ALL, sensor_health(s), 0,
-                          _u16(s.battery_mv) if s.battery_mv > 0 else 65535, -1, -1, 0,
-                          _u16(st["rx_bad_data"] + st["rx_truncated"]), _u16(s.mcu_crc_errors),
-                          _u16(s.mcu_length_errors), _u16(s.mcu_unknown_types), _u16(s.mcu_watchdog_trips))
-        t = self._boot_ms(now)
-        for name, value in (("MCU_STATE", s.mcu_state), ("MCU_FAULTS", s.mcu_faults),
-                            ("MCU_CRC", s.mcu_crc_errors), ("MCU_LEN", s.mcu_length_errors),
-                            ("MCU_UNK", s.mcu_unknown_types), ("MCU_STALE", s.mcu_stale_seq),
-                            ("MCU_WDOG", s.mcu_watchdog_trips),
-                            ("GCS_RXERR", st["rx_bad_data"] + st["rx_truncated"]),
-                            ("SIG_NOSIG", st["unsigned_refused"]), ("SIG_BAD", st["badsig_refused"]),
-                            ("SIG_REPLAY", st["replay_refused"])):
-            c.named_value_int_send(t, name.encode(), _i32(value))
-
-    def _send_fast(self, s: VehicleSnapshot, now: int) -> None:
-        c, t = self._conn.mav, self._boot_ms(now)
-        for name, value in (("LINE_ANG", s.line_angle_deg), ("STEER", s.steering_deg),
-                            ("CURV", s.curvature), ("SPEED", s.speed_m_s),
-                            ("LINE_FOUND", s.line_found_ratio), ("JITTER_US", s.loop_jitter_us)):
-            c.named_value_float_send(t, name.encode(), float(value))
-        if s.mission_step:                       # a mission is loaded (docs/missions.md)
-            c.named_value_float_send(t, b"MIS_STEP", float(s.mission_step))
-            c.named_value_float_send(t, b"MIS_STN", float(s.mission_stations))
-
-    def _send_autopilot_version(self) -> None:
-        caps = mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-        self._conn.mav.autopilot_version_send(caps, 0, 0, 0, 0, bytes(8), bytes(8), bytes(8), 0, 0, 0)
-
     def _text(self, severity: int, text: str) -> None:
-        """STATUSTEXT; texts over 50 bytes go as MAVLink 2 chunks (same id, rising chunk_seq)."""
-        data = text.encode("utf-8", "replace")
-        if len(data) <= STATUSTEXT_LEN:
-            self._conn.mav.statustext_send(severity, data, 0, 0)
-            return
-        self._text_id = self._text_id % 65535 + 1
-        chunks = [data[i:i + STATUSTEXT_LEN] for i in range(0, len(data), STATUSTEXT_LEN)]
-        if len(chunks[-1]) == STATUSTEXT_LEN:
-            chunks.append(b"")        # the reader needs a short (NUL-terminated) last chunk
-        for seq, chunk in enumerate(chunks):
-            self._conn.mav.statustext_send(severity, chunk, self._text_id, seq)
+        self._status_text.send(self._conn.mav, severity, text)
 
     def _notice(self, key: str, severity: int, text: str) -> None:
         now = self._clock()
@@ -529,14 +465,6 @@ def _pid(raw: Any) -> str:
     if isinstance(raw, (bytes, bytearray)):
         raw = raw.decode("ascii", "replace")
     return raw.rstrip("\x00").strip()
-
-
-def _u16(v: int) -> int:
-    return max(0, min(65535, int(v)))
-
-
-def _i32(v: int) -> int:
-    return max(-2**31, min(2**31 - 1, int(v)))
 
 
 __all__ = ["GcsLink", "GcsError"]
