@@ -19,12 +19,11 @@ from typing import Any, Callable
 
 from firmware.config import Config
 
-from . import pymav
+from . import pymav, telemetry
 from .endpoint import check_url, open_endpoint
 from .errors import GcsError  # noqa: F401  (raised by start(); re-exported)
 from .keyfile import load_key
 from .params import ParamStore
-from . import telemetry
 from .port import MODE_BY_NUMBER, VehiclePort, VehicleSnapshot
 from .signing import SignatureGuard
 from .telemetry import SEV_CRITICAL, SEV_INFO, SEV_NOTICE, SEV_WARNING, StatusText

@@ -49,6 +49,7 @@ def send_fast(out: Any, s: VehicleSnapshot, t_ms: int) -> None:
 
 
 def send_autopilot_version(out: Any) -> None:
+    """AUTOPILOT_VERSION, asked for by MAVProxy and QGC on connect: MAVLink 2, C-cast param encoding."""
     caps = mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
     out.autopilot_version_send(caps, 0, 0, 0, 0, bytes(8), bytes(8), bytes(8), 0, 0, 0)
 
