@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from firmware.config import load_config, replace
-from firmware.gcs import GcsLink, VehicleSnapshot
+from firmware.gcs import GcsLink, GcsView
 from firmware.gcs.loop_port import LoopPort
 
 REPO = Path(__file__).resolve().parents[1]
@@ -60,12 +60,12 @@ class _Vehicle:
     """A VehiclePort that answers at once with a fixed, fully populated snapshot."""
 
     def __init__(self) -> None:
-        self.snap = VehicleSnapshot(state="FOLLOWING", armed=True, mode="FOLLOW_LINE", battery_mv=11900,
+        self.snap = GcsView(state="FOLLOWING", armed=True, mode="FOLLOW_LINE", battery_mv=11900,
                                     line_angle_deg=3.0, steering_deg=1.0, curvature=0.2, speed_m_s=0.5,
                                     line_found_ratio=1.0, loop_jitter_us=80.0, camera_ok=True,
                                     link_ok=True, mcu_ok=True)
 
-    def snapshot(self) -> VehicleSnapshot:
+    def snapshot(self) -> GcsView:
         return self.snap
 
     def request_arm(self):
@@ -114,7 +114,7 @@ def _active_run(telemetry_hz: float, with_timer: bool) -> dict[str, float]:
         gcs = subprocess.Popen([sys.executable, "-c", GCS_SCRIPT, str(port), str(RUN_S + 1.0)],
                                stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[1])
         time.sleep(1.0)                                  # connected, parameter list under way
-        clock = time.pthread_getcpuclockid(link._thread.ident)
+        clock = time.pthread_getcpuclockid(link.thread.ident)
         cpu0, wall0 = time.clock_gettime(clock), time.monotonic()
         late = _timer_loop_lateness_us(RUN_S) if with_timer else (time.sleep(RUN_S) or [])
         cpu1, wall1 = time.clock_gettime(clock), time.monotonic()
@@ -165,7 +165,8 @@ def _loop_run(cfg_path: Path, with_gcs: bool) -> dict:
 def loop_jitter() -> dict[str, float | int | str]:
     sys.path.insert(0, str(REPO))
     from tests.hil_sim.mcu_runner import HostMcu, build
-    from tests.test_loop_run import make_frames, write_config
+    from tests.support import write_config
+    from tests.synth_frames import make_frames
 
     build("host")
     with tempfile.TemporaryDirectory(prefix="bench-gcs-") as tmp:

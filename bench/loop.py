@@ -32,7 +32,8 @@ def _run(args: list[str], timeout: float, module: str = "firmware") -> dict:
 def measure() -> dict[str, float | int | str]:
     sys.path.insert(0, str(REPO))
     from tests.hil_sim.mcu_runner import HostMcu, build
-    from tests.test_loop_run import make_frames, write_config
+    from tests.support import write_config
+    from tests.synth_frames import make_frames
 
     build("host")
     out: dict[str, float | int | str] = {}

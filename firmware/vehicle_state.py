@@ -120,7 +120,6 @@ class VehicleStateMachine:
 
     def step(self, inp: "StepInput") -> int:
         """Advance one tick on this tick's facts; returns ACT_* bits for the loop to send."""
-        now = inp.now
         if inp.new_frame:
             self.found_run = self.found_run + 1 if inp.found else 0
         if self._req_mode >= 0:

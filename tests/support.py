@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import time
 import tracemalloc
+from pathlib import Path
 from typing import Callable, TypeVar
 
 import numpy as np
 
 from firmware.vision import LineDetector
 
+REPO = Path(__file__).resolve().parents[1]
 T = TypeVar("T")
 
 
@@ -73,3 +75,25 @@ def link_back(link, clock_ns: Callable[[], int] = time.monotonic_ns) -> bool:
     link.service(clock_ns())
     link.poll()
     return link.connected and link.hello is not None
+
+
+def write_config(path: Path, frames: Path | str, port: str, camera: dict | None = None,
+                 loop: dict | None = None, link: dict | None = None) -> Path:
+    """A vehicle config for a replay camera on `frames` and a link on `port` (tests and benches)."""
+    sections = {
+        "camera": {"backend": "replay", "replay_path": str(frames), "fps": 30, **(camera or {})},
+        "link": {"port": port, "hello_timeout_s": 2.0, "link_timeout_ms": 1000, **(link or {})},
+        "loop": {"controller": "paper", "auto_arm": True, "rate_hz": 100.0,
+                 "status_period_s": 0.5, "line_lost_timeout_s": 0.3, **(loop or {})},
+    }
+    lines = []
+    for name, table in sections.items():
+        lines.append(f"[{name}]")
+        for k, v in table.items():
+            if isinstance(v, bool):
+                v = "true" if v else "false"
+            elif isinstance(v, str):
+                v = '"%s"' % v
+            lines.append(f"{k} = {v}")
+    path.write_text("\n".join(lines) + "\n")
+    return path

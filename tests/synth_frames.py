@@ -215,3 +215,13 @@ def write_frames(tmp: Path, name: str, frames: Sequence[np.ndarray]) -> Path:
     for i, f in enumerate(frames):
         cv2.imwrite(str(d / f"{i:03d}.png"), f)
     return d
+
+
+def make_frames(d: Path, pattern: str, w: int = 640, h: int = 480) -> Path:
+    """A replay folder: one image per character, 'L' = a line, '.' = bare floor."""
+    d.mkdir(parents=True, exist_ok=True)
+    for i, c in enumerate(pattern):
+        scene = line_frame(w, h, offset=20.0 * ((i % 7) - 3)) if c == "L" else \
+            line_frame(w, h, line=False)
+        cv2.imwrite(str(d / f"{i:05d}.png"), scene.frame)
+    return d

@@ -17,7 +17,8 @@ from firmware.gcs.port import MODE_NUMBERS, STATE_NUMBERS
 from firmware.__main__ import build_vehicle, release
 from tests.hil_sim.mcu_runner import HostMcu, build
 from tests.test_gcs_support import Gcs, mav, wait_until
-from tests.test_loop_run import make_frames, write_config
+from tests.support import write_config
+from tests.synth_frames import make_frames
 
 pytestmark = pytest.mark.timeout(120)
 ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from firmware.config import Config, load_config
-from firmware.gcs import GcsLink, VehiclePort, VehicleSnapshot
+from firmware.gcs import GcsLink, VehiclePort, GcsView
 from firmware.gcs.pymav import mavutil
 
 mav = mavutil.mavlink
@@ -51,9 +51,9 @@ class VehicleDouble:
         self.failsafes: list[tuple[str, int]] = []    # (action, clock ns when called)
         self.faults: tuple[str, ...] = ()
 
-    def snapshot(self) -> VehicleSnapshot:
+    def snapshot(self) -> GcsView:
         with self.lock:
-            return VehicleSnapshot(state=self.state, armed=self.armed, mode=self.mode, battery_mv=7400,
+            return GcsView(state=self.state, armed=self.armed, mode=self.mode, battery_mv=7400,
                                    line_angle_deg=12.5, steering_deg=4.2, curvature=0.8,
                                    line_found_ratio=0.9, loop_jitter_us=150.0, camera_ok=True,
                                    link_ok=True, mcu_ok=not self.faults, faults=self.faults,

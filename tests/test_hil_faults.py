@@ -1,5 +1,4 @@
 """Faults: the --faults spec, and what the vehicle does when the camera or the link fails."""
-import math
 
 import pytest
 

@@ -9,7 +9,8 @@ import sys
 import pytest
 
 from tests.hil_sim.mcu_runner import HostMcu, build
-from tests.test_loop_run import REPO, make_frames, write_config
+from tests.support import REPO, write_config
+from tests.synth_frames import make_frames
 
 MEASURED = 10_000
 WARMUP = 1_500

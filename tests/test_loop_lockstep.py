@@ -14,7 +14,7 @@ from firmware import protocol as P
 from firmware.hal.sim_shm import SimBridge, SimBridgeError
 from tests.hil_sim.mcu_runner import HostMcu, build
 from tests.synth_frames import line_frame
-from tests.test_loop_run import REPO, write_config
+from tests.support import REPO, write_config
 
 TICK_NS = 10_000_000
 TICKS = 300

@@ -16,53 +16,21 @@ import threading
 import time
 from pathlib import Path
 
-import cv2
 import pytest
 
 from firmware import protocol as P
 from firmware.config import load_config, replace
 from firmware.hal.link import open_link
 from tests.hil_sim.mcu_runner import HostMcu, build
-from tests.synth_frames import line_frame
+from tests.support import REPO, write_config
+from tests.synth_frames import make_frames
 
-REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(120)
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _mcu_binary():
     build("host")
-
-
-def make_frames(d: Path, pattern: str, w: int = 640, h: int = 480) -> Path:
-    """A replay folder: one image per character, 'L' = a line, '.' = bare floor."""
-    d.mkdir(parents=True, exist_ok=True)
-    for i, c in enumerate(pattern):
-        scene = line_frame(w, h, offset=20.0 * ((i % 7) - 3)) if c == "L" else \
-            line_frame(w, h, line=False)
-        cv2.imwrite(str(d / f"{i:05d}.png"), scene.frame)
-    return d
-
-
-def write_config(path: Path, frames: Path | str, port: str, camera: dict | None = None,
-                 loop: dict | None = None, link: dict | None = None) -> Path:
-    sections = {
-        "camera": {"backend": "replay", "replay_path": str(frames), "fps": 30, **(camera or {})},
-        "link": {"port": port, "hello_timeout_s": 2.0, "link_timeout_ms": 1000, **(link or {})},
-        "loop": {"controller": "paper", "auto_arm": True, "rate_hz": 100.0,
-                 "status_period_s": 0.5, "line_lost_timeout_s": 0.3, **(loop or {})},
-    }
-    lines = []
-    for name, table in sections.items():
-        lines.append(f"[{name}]")
-        for k, v in table.items():
-            if isinstance(v, bool):
-                v = "true" if v else "false"
-            elif isinstance(v, str):
-                v = '"%s"' % v
-            lines.append(f"{k} = {v}")
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 class LoopProc:

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from firmware.config import load_config, replace
+from firmware.config import load_config
 from tests.hil_sim.branches import Lines, route_course, truncate
 from tests.hil_sim.course import CourseError, load_course, parse_course
 from tests.hil_sim.delivery import Delivery

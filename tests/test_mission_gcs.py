@@ -3,23 +3,23 @@ MIS_STEP / MIS_STN) from a MissionRunner."""
 from firmware import mission as M
 from firmware.config import load_config
 from firmware.gcs.loop_port import _mission
-from firmware.gcs.port import VehicleSnapshot
+from firmware.gcs.port import GcsView
 from firmware.mission import MissionRunner, load_mission
-from firmware.snapshot import VehicleSnapshot as LoopSnapshot
+from firmware.snapshot import VehicleSnapshot
 
 CFG = load_config()
 
 
-def published(r: MissionRunner) -> LoopSnapshot:
+def published(r: MissionRunner) -> VehicleSnapshot:
     """The mission fields as the loop publishes them at the end of a tick."""
-    s = LoopSnapshot()
+    s = VehicleSnapshot()
     s.mission_loaded, s.mission_index, s.mission_steps = True, r.index, r.n_steps
     s.mission_stations, s.mission_fault, s.mission_done = r.stations, r.fault, r.done
     return s
 
 
 def test_snapshot_mission_fields():
-    assert _mission(LoopSnapshot(), None) == {} and VehicleSnapshot().mission_step == 0
+    assert _mission(VehicleSnapshot(), None) == {} and GcsView().mission_step == 0
     r = MissionRunner(CFG, load_mission("tests/hil_sim/missions/no_green.json", CFG))
     f = _mission(published(r), r)
     assert f == {"mission_step": 2, "mission_stations": 0,
@@ -29,4 +29,4 @@ def test_snapshot_mission_fields():
     assert r.fault == M.M_FAULT_FORK and r.hold and r.speed_cap_m_s == 0.0
     f = _mission(published(r), r)
     assert f["mission_text"] == "mission FAULT: no fork (step 2/3)"
-    assert VehicleSnapshot(**f).mission_text == f["mission_text"]
+    assert GcsView(**f).mission_text == f["mission_text"]

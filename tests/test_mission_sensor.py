@@ -1,6 +1,5 @@
 """Fork and marker sensing (firmware/vision/forks.py) and the mission executor on rendered frames of
 the delivery course, with an ideal vehicle (it drives exactly the commanded speed along the line)."""
-import math
 
 import numpy as np
 import pytest

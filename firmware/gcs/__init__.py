@@ -6,7 +6,7 @@ from .errors import GcsError
 from .keyfile import load_key
 from .link import GcsLink
 from .params import PARAMS, ParamStore
-from .port import MODE_NUMBERS, STATE_NUMBERS, VehiclePort, VehicleSnapshot
+from .port import MODE_NUMBERS, STATE_NUMBERS, VehiclePort, GcsView
 
-__all__ = ["GcsError", "GcsLink", "VehiclePort", "VehicleSnapshot", "MODE_NUMBERS", "STATE_NUMBERS",
+__all__ = ["GcsError", "GcsLink", "VehiclePort", "GcsView", "MODE_NUMBERS", "STATE_NUMBERS",
            "PARAMS", "ParamStore", "load_key"]

@@ -24,7 +24,7 @@ from .endpoint import check_url, open_endpoint
 from .errors import GcsError  # noqa: F401  (raised by start(); re-exported)
 from .keyfile import load_key
 from .params import ParamStore
-from .port import MODE_BY_NUMBER, VehiclePort, VehicleSnapshot
+from .port import MODE_BY_NUMBER, VehiclePort, GcsView
 from .signing import SignatureGuard
 from .telemetry import SEV_CRITICAL, SEV_INFO, SEV_NOTICE, SEV_WARNING, StatusText
 
@@ -153,7 +153,7 @@ class GcsLink:
         self._t0 = now
         self._hb_due = self._tel_due = now
         self._tel_period = int(S / self.g.telemetry_hz)
-        self._snap = VehicleSnapshot()
+        self._snap = GcsView()
         self._snap_at = 0
         self._snap_told = False                # the first snapshot read is told whole
         self._gcs_seen_ns = now                # silence is counted from start: see docs/gcs.md

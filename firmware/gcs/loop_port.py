@@ -11,9 +11,9 @@ from typing import Any, Mapping
 
 from firmware import vehicle_state as VS
 from firmware.config import Config
-from firmware.snapshot import VehicleSnapshot as LoopSnapshot
+from firmware.snapshot import VehicleSnapshot
 
-from .port import VehicleSnapshot
+from .port import GcsView
 
 log = logging.getLogger("firmware.gcs")
 
@@ -30,7 +30,7 @@ class LoopPort:
         self._snapshots = None
         self._commands = None
         self._mission = None
-        self._snap = LoopSnapshot()
+        self._snap = VehicleSnapshot()
         self._f0 = self._g0 = 0
         self._ratio = 0.0
         self.applied_changes: dict[str, Any] = {}   # every tuning change handed to the loop
@@ -42,20 +42,20 @@ class LoopPort:
         self._snapshots = vehicle.snapshots
         self._commands = vehicle.commands
         self._mission = vehicle.p.mission        # its step list, to name the current step
-        self._snap = LoopSnapshot(len(vehicle.snapshots.back().bands))
+        self._snap = VehicleSnapshot(len(vehicle.snapshots.back().bands))
 
-    def _read(self) -> LoopSnapshot:
+    def _read(self) -> VehicleSnapshot:
         if self._snapshots is not None:
             self._snapshots.read_into(self._snap)
         return self._snap
 
-    def snapshot(self) -> VehicleSnapshot:
+    def snapshot(self) -> GcsView:
         s = self._read()
         if s.frames - self._f0 >= RATIO_MIN_FRAMES:
             self._ratio = (s.found_frames - self._g0) / (s.frames - self._f0)
             self._f0, self._g0 = s.frames, s.found_frames
         causes = s.causes
-        return VehicleSnapshot(
+        return GcsView(
             state=VS.STATE_NAMES[s.state], armed=bool(s.armed), mode=MODE_NAMES[s.mode],
             battery_mv=s.battery_mv, line_angle_deg=float(s.ctl_angle_deg),
             steering_deg=float(s.ctl_steering_deg), curvature=s.curv_per_km / 1000.0,
@@ -69,7 +69,7 @@ class LoopPort:
             mcu_stale_seq=s.mcu_stale_seq, mcu_watchdog_trips=s.mcu_watchdog_trips,
             **_mission(s, self._mission))
 
-    def _why_not(self, s: LoopSnapshot) -> str:
+    def _why_not(self, s: VehicleSnapshot) -> str:
         if s.state == VS.FAULT:
             return "FAULT: " + ", ".join(n for b, n in VS.CAUSE_NAMES.items() if s.causes & b)
         return f"state {VS.STATE_NAMES[s.state]}, arming needs READY"
@@ -111,7 +111,7 @@ class LoopPort:
             self._commands.mode("hold")
 
 
-def _mission(s: LoopSnapshot, runner: Any) -> dict:
+def _mission(s: VehicleSnapshot, runner: Any) -> dict:
     """The mission fields of the GCS view, from the snapshot (and the runner's fixed step list)."""
     if not s.mission_loaded or runner is None:
         return {}

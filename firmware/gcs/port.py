@@ -13,7 +13,7 @@ from firmware.config import Config
 
 
 @dataclass(frozen=True, slots=True)
-class VehicleSnapshot:
+class GcsView:
     """What the ground station is told: a consistent copy taken by the loop, read by the link."""
     state: str = "BOOT"            # vehicle state name (STATE_NUMBERS); sent as HEARTBEAT.custom_mode
     armed: bool = False
@@ -44,7 +44,7 @@ class VehicleSnapshot:
 class VehiclePort(Protocol):
     """Implemented by the loop. Called from the link thread; thread-safe and non-blocking."""
 
-    def snapshot(self) -> VehicleSnapshot:
+    def snapshot(self) -> GcsView:
         """The latest published state (called up to ~50 times a second)."""
 
     def request_arm(self) -> tuple[bool, str]:
@@ -108,6 +108,6 @@ def state_number(state: str) -> int:
     return STATE_NUMBERS.get(state, STATE_UNKNOWN)
 
 
-def sensor_health(s: VehicleSnapshot) -> int:
+def sensor_health(s: GcsView) -> int:
     return ((SENSOR_CAMERA if s.camera_ok else 0) | (SENSOR_LINK if s.link_ok else 0)
             | (SENSOR_MCU if s.mcu_ok else 0) | (SENSOR_BATTERY if s.battery_mv > 0 else 0))

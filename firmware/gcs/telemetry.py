@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from .port import (MAV_STATE_ACTIVE, MAV_STATE_STANDBY, SENSORS_ALL, SYSTEM_STATUS, VehicleSnapshot,
+from .port import (MAV_STATE_ACTIVE, MAV_STATE_STANDBY, SENSORS_ALL, SYSTEM_STATUS, GcsView,
                    sensor_health, state_number)
 from .pymav import mavlink as mav
 
@@ -16,7 +16,7 @@ STATE_SEVERITY = {"FAULT": SEV_CRITICAL, "ESTOP": SEV_EMERGENCY, "LINE_LOST": SE
 STATUSTEXT_LEN = 50
 
 
-def send_slow(out: Any, s: VehicleSnapshot, counters: Mapping[str, int], t_ms: int) -> None:
+def send_slow(out: Any, s: GcsView, counters: Mapping[str, int], t_ms: int) -> None:
     """The 1 Hz set: HEARTBEAT, SYS_STATUS and the counters as NAMED_VALUE_INT."""
     base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if s.armed else 0)
     status = SYSTEM_STATUS.get(s.state, MAV_STATE_ACTIVE if s.armed else MAV_STATE_STANDBY)
@@ -37,7 +37,7 @@ def send_slow(out: Any, s: VehicleSnapshot, counters: Mapping[str, int], t_ms: i
         out.named_value_int_send(t_ms, name.encode(), _i32(value))
 
 
-def send_fast(out: Any, s: VehicleSnapshot, t_ms: int) -> None:
+def send_fast(out: Any, s: GcsView, t_ms: int) -> None:
     """The `[gcs] telemetry_hz` set: NAMED_VALUE_FLOAT (and the mission's, when one is loaded)."""
     for name, value in (("LINE_ANG", s.line_angle_deg), ("STEER", s.steering_deg),
                         ("CURV", s.curvature), ("SPEED", s.speed_m_s),
@@ -54,12 +54,12 @@ def send_autopilot_version(out: Any) -> None:
     out.autopilot_version_send(caps, 0, 0, 0, 0, bytes(8), bytes(8), bytes(8), 0, 0, 0)
 
 
-def status_changes(old: VehicleSnapshot | None, s: VehicleSnapshot) -> list[tuple[int, str]]:
+def status_changes(old: GcsView | None, s: GcsView) -> list[tuple[int, str]]:
     """The STATUSTEXTs (severity, text) for what changed from `old` to `s` (`old` None: the first)."""
     texts: list[tuple[int, str]] = []
     if old is None:
         texts.append((SEV_INFO, f"AINS state {s.state}, {'armed' if s.armed else 'disarmed'}"))
-        old = VehicleSnapshot(state=s.state, armed=s.armed)
+        old = GcsView(state=s.state, armed=s.armed)
     if s.state != old.state:
         texts.append((STATE_SEVERITY.get(s.state, SEV_INFO), f"state {old.state} -> {s.state}"))
     if s.armed != old.armed:

@@ -17,14 +17,12 @@ other interface: 16 bytes per frame (one `struct can_frame`).
 from __future__ import annotations
 
 import errno
-import os
 import select
 import time
 
 import can
 
 from firmware import can_map as M
-from firmware import protocol as P
 from firmware.hal.link import Link, LinkError
 
 WRITE_TIMEOUT_S = 0.05            # a frame the adapter cannot take within this long: link lost

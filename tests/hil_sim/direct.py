@@ -22,7 +22,7 @@ from firmware.config import Config, replace
 from firmware.protocol import setpoint_units
 from tests.hil_sim.course import Course
 from tests.hil_sim.faults import Faults
-from tests.hil_sim.world import STEP_US, World
+from tests.hil_sim.world import World
 
 SETPOINT_WIRE_BYTES = 12        # docs/protocol.md: a SETPOINT is 12 bytes on the wire
 PROCESSING_US = 6000            # frame arrival -> setpoint written (vision + controller on a Pi 4)

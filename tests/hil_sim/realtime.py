@@ -35,7 +35,7 @@ def run_hil_qemu(course, cfg, controller: str, faults, seed: int = 1, progress=N
     from tests.hil_sim.cli import MCU_STOPPING, InprocComputer, LinkProxy, UsageError
     from tests.hil_sim.mcu_runner import build
     from tests.hil_sim.qemu_runner import BOARD, QemuMcu, missing_tools
-    from tests.hil_sim.world import STEP_US, World
+    from tests.hil_sim.world import World
 
     if link != "uart":
         raise UsageError("--mcu qemu: QEMU emulates no CAN controller; use --link uart")
