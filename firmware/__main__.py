@@ -98,9 +98,10 @@ def _open_parts(cfg: Config, opened: list, notifier):
         pacer = Pacer()
     warm_up(detector, controller, np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8))
     session = McuSession(cfg, link, events, pacer, notifier, clock)
-    return Parts(clock, camera, link, session, detector, controller,
-                 VS.VehicleStateMachine(cfg.loop), events, pacer, notifier, mission, button,
-                 realtime)
+    return Parts(clock=clock, camera=camera, link=link, session=session, detector=detector,
+                 controller=controller, sm=VS.VehicleStateMachine(cfg.loop), events=events,
+                 pacer=pacer, notifier=notifier, mission=mission, button=button,
+                 realtime_applied=realtime)
 
 
 def _mission(cfg: Config, events):

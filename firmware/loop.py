@@ -61,6 +61,8 @@ class Parts:
     notifier: Any               # firmware.hal.sdnotify.Notifier
     mission: Any = None         # firmware.mission.MissionRunner when [mission] file
     button: Any = None          # firmware.hal.gpio.GpioButton when [loop] arm_gpio
+    frame_tap: Any = None       # firmware.taps.FrameTap when a reader wants every frame
+    snapshot_tap: Any = None    # firmware.taps.SnapshotTap when a reader wants every tick
     realtime_applied: list = field(default_factory=list)
 
 
@@ -123,6 +125,8 @@ class VehicleLoop:
             self.frames += 1
             if found:
                 self.found_frames += 1
+            if p.frame_tap is not None:
+                p.frame_tap.offer(self.frame, ts, self.snapshots.seq + 1)   # this tick's snapshot
         tel = p.link.telemetry
         self._mission_tick(now, tel)
         inp = self.step_in
@@ -142,8 +146,11 @@ class VehicleLoop:
                 if act & VS.ACT_ARM:
                     p.controller.reset()
                 s.act(act, now)
-        fill(self.snapshots.back(), self, now, ts, f2w)   # in place, then one store publishes it
+        snap = self.snapshots.back()
+        fill(snap, self, now, ts, f2w)          # in place, then one store publishes it
         self.snapshots.publish()
+        if p.snapshot_tap is not None:
+            p.snapshot_tap.push(snap)
         p.notifier.watchdog()
 
     def _mission_tick(self, now: int, tel) -> None:

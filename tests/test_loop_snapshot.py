@@ -133,3 +133,28 @@ def test_the_vehicle_program_imports_no_simulator_backend_unless_configured():
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_taps_hand_over_every_item_and_say_when_one_was_overwritten():
+    import numpy as np
+
+    from firmware.taps import FrameTap, SnapshotTap
+    tap = FrameTap(4, 6, 8)
+    mine = np.zeros((6, 8, 3), np.uint8)
+    assert not tap.read(0, mine)                     # nothing written yet
+    for i in range(6):
+        tap.offer(np.full((6, 8, 3), i, np.uint8), 1000 + i, 50 + i)
+    assert not tap.read(1, mine)                     # overwritten: the reader fell behind
+    assert tap.read(3, mine) and mine[0, 0, 0] == 3 and tap.time_of(3) == 1003 and tap.tick_of(3) == 53
+    assert tap.read(5, mine) and mine[5, 7, 2] == 5
+    assert not tap.read(2, mine)                     # size - 1 behind at most: slot 2 is being refilled
+    snaps = SnapshotTap(3, 2)
+    buf = SnapshotBuffer(2)
+    for i in range(1, 5):
+        rec = buf.back()
+        rec.t_ns, rec.state = i * 10, i % 8
+        buf.publish()
+        snaps.push(rec)
+    out = VehicleSnapshot(2)
+    assert not snaps.read(1, out)
+    assert snaps.read(3, out) and out.seq == 4 and out.t_ns == 40 and out.state == 4

@@ -1,0 +1,94 @@
+"""Taps: every camera frame and every tick's snapshot, for readers that must not miss one.
+
+The published snapshot (firmware/snapshot.py) gives a reader the newest tick; a reader that needs
+each tick (the recorder) or the camera frames (the recorder, the browser console's live view) reads
+a tap instead. A tap is a ring of preallocated slots the loop's control tick copies into (no
+allocation, never waiting); a reader copies slot `i` out into its own buffer and learns whether the
+loop overwrote it meanwhile (then it was dropped: the reader fell more than `size - 1` behind).
+
+    tap = FrameTap(8, 480, 640)          # built by the composition root when a reader wants frames
+    tap.offer(frame, capture_ns, tick)   # the tick, on each new frame
+    i = tap.head - 1                     # any thread: the newest index
+    ok = tap.read(i, mine)               # False: slot i was overwritten (or not written yet)
+"""
+from __future__ import annotations
+
+from array import array
+
+import numpy as np
+
+from firmware.snapshot import VehicleSnapshot
+
+
+class _Ring:
+    """The index rule shared by the taps: the writer fills slot head % size, then bumps head."""
+
+    __slots__ = ("size", "head", "times", "ticks")
+
+    def __init__(self, size: int) -> None:
+        if size < 2:
+            raise ValueError("a tap needs at least 2 slots")
+        self.size = size
+        self.head = 0                           # items written so far; the next goes to head % size
+        self.times = array("q", bytes(8 * size))
+        self.ticks = array("q", bytes(8 * size))
+
+    def _valid(self, i: int) -> bool:
+        """Item i is (still) whole in its slot: written, and the writer has not begun item i + size."""
+        return 0 <= i < self.head and self.head - i < self.size
+
+    def time_of(self, i: int) -> int:
+        return self.times[i % self.size]
+
+    def tick_of(self, i: int) -> int:
+        return self.ticks[i % self.size]
+
+
+class FrameTap(_Ring):
+    """Camera frames (H×W×3 uint8) with their capture time and the tick that used them."""
+
+    __slots__ = ("frames",)
+
+    def __init__(self, size: int, height: int, width: int) -> None:
+        super().__init__(size)
+        self.frames = np.zeros((size, height, width, 3), np.uint8)
+
+    def offer(self, frame: np.ndarray, capture_ns: int, tick: int) -> None:
+        """The loop's thread: copy a new frame in (allocation-free)."""
+        k = self.head % self.size
+        np.copyto(self.frames[k], frame)
+        self.times[k] = capture_ns
+        self.ticks[k] = tick
+        self.head += 1
+
+    def read(self, i: int, dst: np.ndarray) -> bool:
+        """Copy frame i into dst; False when it is not there (not yet written, or overwritten)."""
+        if not self._valid(i):
+            return False
+        np.copyto(dst, self.frames[i % self.size])
+        return self._valid(i)
+
+
+class SnapshotTap(_Ring):
+    """Every tick's VehicleSnapshot (the recorder reads each one)."""
+
+    __slots__ = ("records",)
+
+    def __init__(self, size: int, n_bands: int) -> None:
+        super().__init__(size)
+        self.records = tuple(VehicleSnapshot(n_bands) for _ in range(size))
+
+    def push(self, snap: VehicleSnapshot) -> None:
+        """The loop's thread: copy the tick's snapshot in (allocation-free)."""
+        k = self.head % self.size
+        self.records[k].copy_from(snap)
+        self.times[k] = snap.t_ns
+        self.ticks[k] = snap.seq
+        self.head += 1
+
+    def read(self, i: int, dst: VehicleSnapshot) -> bool:
+        """Copy snapshot i into dst; False when it is not there (not yet written, or overwritten)."""
+        if not self._valid(i):
+            return False
+        dst.copy_from(self.records[i % self.size])
+        return self._valid(i)
