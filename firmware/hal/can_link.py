@@ -17,7 +17,6 @@ other interface: 16 bytes per frame (one `struct can_frame`).
 from __future__ import annotations
 
 import errno
-import select
 import time
 
 import can
@@ -179,12 +178,3 @@ class CanLink(Link):
         if errors != self._asm_errors:
             self._rx_error(errors - self._asm_errors)
             self._asm_errors = errors
-
-    def _wait(self, timeout_s: float) -> None:
-        if self._fd >= 0:
-            try:
-                select.select([self._fd], [], [], timeout_s)
-                return
-            except (OSError, ValueError):
-                pass
-        time.sleep(timeout_s)

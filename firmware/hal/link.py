@@ -10,7 +10,8 @@ frames) and a frame backend (CAN: one CAN frame per message) fit equally:
     _close()                             release it (never raises)
     _send(msg_type, seq, payload) -> int write one message; return the bytes put on the wire
     _receive(handler) -> None            non-blocking: handler(msg_type, seq, payload) per message
-    _wait(timeout_s)                     optional: block until input may be waiting (default: sleep)
+    _wait(timeout_s)                     optional: block until input may be waiting (default:
+                                         select() on `self._fd` when a backend sets it, else sleep)
 
 Hooks raise any exception in the backend's `IO_ERRORS` for I/O failures; the base turns those into
 the disconnected state (counted), never into an exception from `poll()` or a send.
@@ -23,6 +24,7 @@ one 0x00), so it can serve as the simulator's `link_rx_total`.
 from __future__ import annotations
 
 import importlib
+import select
 import struct
 import time
 from typing import Callable
@@ -130,7 +132,15 @@ class Link:
     def _receive(self, handler: Callable[[int, int, memoryview], None]) -> None:
         raise NotImplementedError
 
+    _fd = -1                       # a backend's pollable file descriptor, when it has one
+
     def _wait(self, timeout_s: float) -> None:
+        if self._fd >= 0:
+            try:
+                select.select([self._fd], [], [], timeout_s)
+                return
+            except (OSError, ValueError):
+                pass                   # closed under us: the next poll reports it
         time.sleep(timeout_s)
 
     def _rx_error(self, n: int = 1) -> None:

@@ -191,12 +191,3 @@ class SerialLink(Link):
                 self._dec_errors = errors
             if len(data) < READ_CHUNK:
                 break
-
-    def _wait(self, timeout_s: float) -> None:
-        if self._fd >= 0:
-            try:
-                select.select([self._fd], [], [], timeout_s)
-                return
-            except (OSError, ValueError):
-                pass
-        time.sleep(timeout_s)
