@@ -125,8 +125,6 @@ class VehicleLoop:
             self.frames += 1
             if found:
                 self.found_frames += 1
-            if p.frame_tap is not None:
-                p.frame_tap.offer(self.frame, ts, self.snapshots.seq + 1)   # this tick's snapshot
         tel = p.link.telemetry
         self._mission_tick(now, tel)
         inp = self.step_in
@@ -151,6 +149,8 @@ class VehicleLoop:
         self.snapshots.publish()
         if p.snapshot_tap is not None:
             p.snapshot_tap.push(snap)
+        if ts and p.frame_tap is not None:      # after the setpoint went: off frame-to-wire
+            p.frame_tap.offer(self.frame, ts, snap.seq)
         p.notifier.watchdog()
 
     def _mission_tick(self, now: int, tel) -> None:
