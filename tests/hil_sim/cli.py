@@ -671,7 +671,20 @@ def _load(args):
         cfg = load_config(args.config, args.overlay)
     except (CourseError, ConfigError) as exc:
         raise UsageError(str(exc)) from None
+    check_mission(course_config(cfg, course))
     return course, cfg
+
+
+def check_mission(cfg) -> None:
+    """Read `[mission] file` once before anything starts, so a missing file or a bad step is one
+    line and a usage exit, as in `python -m firmware` (which reads it again itself)."""
+    if not cfg.mission.file:
+        return
+    from firmware.mission import MissionError, load_mission
+    try:
+        load_mission(cfg.mission.file, cfg)
+    except MissionError as exc:
+        raise UsageError(f"[mission] file: {exc}") from None
 
 
 def cmd_run(argv: list[str]) -> int:

@@ -1,0 +1,45 @@
+"""`python -m tests.hil_sim run|compare` as a user meets it: bad input is one line and exit 2, before
+anything is built or started; the compare progress says which controller of how many is running."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.hil_sim import cli
+
+REPO = Path(__file__).resolve().parents[1]
+DELIVERY = str(REPO / "tests" / "hil_sim" / "courses" / "delivery.json")
+MISSION = REPO / "tests" / "hil_sim" / "missions" / "delivery.toml"
+
+
+def _overlay(tmp_path: Path, mission: Path) -> str:
+    path = tmp_path / "o.toml"
+    path.write_text('[mission]\nfile = "%s"\n' % mission)
+    return str(path)
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.mark.parametrize("command", ["run", "compare"])
+def test_missing_mission_file_is_one_line_and_a_usage_exit(tmp_path, capsys, command):
+    gone = tmp_path / "nope.toml"
+    rc = cli.main(["--course", DELIVERY, "--overlay", _overlay(tmp_path, gone), "--quiet"], command)
+    assert rc == 2
+    assert _one_line(capsys) == "hil_sim %s: [mission] file: %s: no such mission file" % (command, gone)
+
+
+def test_mission_with_a_typo_colour_is_one_line_and_a_usage_exit(tmp_path, capsys):
+    bad = tmp_path / "blu.toml"
+    text = MISSION.read_text()
+    assert 'take = "blue"' in text
+    bad.write_text(text.replace('take = "blue"', 'take = "blu"', 1))
+    rc = cli.main(["--course", DELIVERY, "--overlay", _overlay(tmp_path, bad), "--quiet"], "run")
+    assert rc == 2
+    assert _one_line(capsys) == ("hil_sim run: [mission] file: %s: steps[2].take: no colour profile "
+                                 "named 'blu' (have blue, green, red, yellow)" % bad)
