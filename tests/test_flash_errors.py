@@ -1,7 +1,9 @@
 """flash.py's user-facing errors: one line on stderr, non-zero exit, never a traceback."""
 from __future__ import annotations
 
+import contextlib
 import os
+import termios
 import tty
 from pathlib import Path
 
@@ -102,4 +104,64 @@ def test_usage_errors() -> None:
     assert "--reset-map: 'boot0=cts' is not boot0=[!]rts|dtr" in line
     assert "not an address" in _one_line_error(run_flash("--port", "/dev/null", "--base", "nowhere",
                                                          "x.bin"), code=2)
-    assert "--port" in _one_line_error(run_flash("x.bin"), code=2)
+    line = _one_line_error(run_flash("x.bin"), code=2)   # before the missing file: usage first
+    assert line == "flash.py: error: --port PORT is required (only --dry-run opens no port)"
+
+
+def test_parity_a_pty_cannot_carry_is_one_line(tmp_path: Path, fw: Path) -> None:
+    """Linux takes 8E1 on a pty by dropping PARENB while the speed changes, and refuses it (EINVAL)
+    once nothing else would change: pyserial's termios.error used to escape as a traceback."""
+    with BootSim(tmp_path) as sim:
+        with contextlib.suppress(termios.error):      # as a first run at 115200 8E1 leaves it
+            serial.Serial(str(sim.link), 115200, parity=serial.PARITY_EVEN).close()
+        result = run_flash("--port", str(sim.link), "--parity", "even", str(fw))
+        sim.stop()
+    assert "Traceback" not in result.stderr
+    if result.returncode == 0:
+        pytest.skip("this kernel takes 8E1 on a pty without complaint")
+    assert _one_line_error(result) == (
+        "flash.py: error: port %s refused 115200 baud 8E1: Invalid argument (a pseudo-terminal, "
+        "such as the bootloader simulator, carries no parity: use --parity none or auto)" % sim.link)
+
+
+def test_every_port_layer_error_is_a_port_error(monkeypatch) -> None:
+    """Whatever pyserial or termios raise while opening, reading or writing becomes a PortError."""
+    from tools.stm32boot import port as P
+    from tools.stm32boot.errors import PortError
+
+    class Broken:
+        rts = dtr = None
+
+        def open(self):
+            raise termios.error(22, "Invalid argument")
+
+        def read(self, n):
+            raise OSError(5, "Input/output error")
+
+        write = read
+
+    monkeypatch.setattr(P.serial, "serial_for_url", lambda *a, **k: Broken())
+    port = P.Port("/dev/ttyUSB7", 115200, "even")
+    with pytest.raises(PortError, match=r"^port /dev/ttyUSB7 refused 115200 baud 8E1: Invalid "
+                                        r"argument \(check --baud and --parity\)$"):
+        port.open()
+    port._ser = Broken()
+    with pytest.raises(PortError, match="failed while reading: .*Input/output error"):
+        port.read(1, 0.0)
+    with pytest.raises(PortError, match="failed while writing: .*Input/output error"):
+        port.write(b"\x7f")
+
+
+def test_auto_parity_is_none_only_on_a_pty(tmp_path: Path) -> None:
+    from tools.stm32boot.port import resolve_parity
+    master, slave = os.openpty()
+    try:
+        (tmp_path / "link").symlink_to(os.ttyname(slave))
+        assert resolve_parity("auto", str(tmp_path / "link")) == "none"
+        assert resolve_parity("even", str(tmp_path / "link")) == "even"
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert resolve_parity("auto", "/dev/null") == "even"          # a character device, not a pty
+    assert resolve_parity("auto", "socket://localhost:7") == "even"
+    assert resolve_parity("auto", str(tmp_path / "ttyNOPE")) == "even"   # open says it is missing

@@ -148,6 +148,27 @@ def test_dry_run_touches_no_port(tmp_path: Path, tiny_elf: Path) -> None:
     assert "synchronised" not in log and flash == b"\xff" * FLASH_SIZE
 
 
+def test_dry_run_needs_no_port(tmp_path: Path, tiny_elf: Path) -> None:
+    out = _ok(run_flash("--dry-run", "--go", str(tiny_elf)))
+    assert "write: 636 bytes in 3 blocks" in out and "go: 0x08000000" in out
+
+
+def test_typical_use_command_on_the_simulator_twice(tmp_path: Path) -> None:
+    """docs/flash.md's "Typical use" line with the simulator's pty as PORT, no --parity: the default
+    (auto) talks 8N1 on a pty. The second run used to end in `termios.error: (22, ...)`."""
+    images = [_random(8 * KIB, 11), _random(6 * KIB, 12)]
+    with BootSim(tmp_path, "--app-mode") as sim:
+        for i, image in enumerate(images):
+            (tmp_path / "fw.bin").write_bytes(image)
+            result = run_flash("--port", str(sim.link), "--go", str(tmp_path / "fw.bin"))
+            out = _ok(result)
+            assert ("port: %s is a pseudo-terminal, which carries no parity: talking 8N1"
+                    % sim.link) in result.stderr + out, i
+            assert "go: started the application at 0x08000000" in result.stderr + out, i
+        flash = sim.stop()
+    assert flash[:len(images[1])] == images[1]
+
+
 def test_via_app_entry_and_back_after_go(tmp_path: Path) -> None:
     first, second = _random(8 * KIB, 5), _random(12 * KIB, 6)
     (tmp_path / "a.bin").write_bytes(first)

@@ -2,6 +2,7 @@
 """Flash an STM32F405 through its ROM UART bootloader (ST AN3155).
 
     python tools/flash.py --port PORT [--baud 115200] [--verify] [--go] FIRMWARE
+    python tools/flash.py --dry-run [--go] FIRMWARE          (the plan only; no port)
 
 FIRMWARE is .bin (placed at --base, default 0x08000000), .elf or Intel .hex. Only the sectors the
 image covers are erased. See docs/flash.md.
@@ -18,6 +19,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 from tools.stm32boot.entry import ENTRIES  # noqa: E402
 from tools.stm32boot.errors import FlashError  # noqa: E402
 from tools.stm32boot.plan import ERASE_MODES  # noqa: E402
+from tools.stm32boot.port import PARITIES  # noqa: E402
 from tools.stm32boot.progress import Progress  # noqa: E402
 from tools.stm32boot.run import Options, run  # noqa: E402
 
@@ -40,10 +42,12 @@ class _Parser(argparse.ArgumentParser):
 def _parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="flash.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("firmware", nargs="?", metavar="FIRMWARE", help=".bin, .elf or .hex image")
-    ap.add_argument("--port", required=True, help="serial port or pyserial URL (e.g. /dev/ttyUSB0)")
+    ap.add_argument("--port", help="serial port or pyserial URL (e.g. /dev/ttyUSB0); "
+                                   "required unless --dry-run")
     ap.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
-    ap.add_argument("--parity", choices=("even", "none"), default="even",
-                    help="even = the ROM's 8E1 (default); none = 8N1 (simulators on a pty)")
+    ap.add_argument("--parity", choices=PARITIES, default="auto",
+                    help="even = the ROM's 8E1; none = 8N1; auto (default) = even, but none on a "
+                         "pseudo-terminal such as the bootloader simulator (a pty carries no parity)")
     ap.add_argument("--enter", choices=ENTRIES, default="via-app",
                     help="how to reach the bootloader (default via-app: ask our firmware to jump)")
     ap.add_argument("--reset-map", metavar="SPEC",

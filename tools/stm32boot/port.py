@@ -8,14 +8,40 @@ soon as its bytes are there, so the poll only bounds how late a deadline is noti
 from __future__ import annotations
 
 import errno
+import os
+import stat
 import time
 
 import serial
+
+try:
+    import termios
+    _TERMIOS_ERROR: tuple = (termios.error,)
+except ImportError:          # not POSIX: pyserial raises its own errors there
+    _TERMIOS_ERROR = ()
 
 from tools.stm32boot.errors import BootTimeout, PortError
 
 POLL_S = 0.02
 BUSY_RETRY_S = 1.0
+PARITIES = ("auto", "even", "none")
+PTY_MAJORS = range(136, 144)      # Linux: Unix98 pseudo-terminal slaves (/dev/pts/N)
+
+
+def is_pty(name: str) -> bool:
+    """True when `name` (or the symlink's target) is a pseudo-terminal, which carries no parity."""
+    try:
+        st = os.stat(name)
+    except (OSError, ValueError):
+        return False                 # a pyserial URL, or nothing there (open says which)
+    return stat.S_ISCHR(st.st_mode) and os.major(st.st_rdev) in PTY_MAJORS
+
+
+def resolve_parity(parity: str, name: str) -> str:
+    """`auto`: the ROM's 8E1 on a serial port, 8N1 on a pty (the bootloader simulator)."""
+    if parity != "auto":
+        return parity
+    return "none" if is_pty(name) else "even"
 
 
 class Port:
@@ -54,6 +80,8 @@ class Port:
             ser.open()
         except serial.SerialException as exc:
             raise PortError(_open_message(self.name, exc)) from exc
+        except _TERMIOS_ERROR as exc:    # tcsetattr refused the settings (EINVAL)
+            raise PortError(_settings_message(self.name, self.baud, self.parity, exc)) from exc
         except (ValueError, OSError) as exc:
             raise PortError("cannot open port %s: %s" % (self.name, exc)) from exc
         self._ser = ser
@@ -82,7 +110,7 @@ class Port:
             self.ser.write(data)
         except serial.SerialTimeoutException as exc:
             raise BootTimeout("writing to %s timed out (flow control stuck?)" % self.name) from exc
-        except serial.SerialException as exc:
+        except (serial.SerialException, OSError, *_TERMIOS_ERROR) as exc:
             raise PortError("port %s failed while writing: %s" % (self.name, exc)) from exc
 
     def read(self, n: int, timeout: float) -> bytes:
@@ -92,14 +120,14 @@ class Port:
             data = self.ser.read(n)
             while len(data) < n and time.monotonic() < deadline:
                 data += self.ser.read(n - len(data))
-        except serial.SerialException as exc:
+        except (serial.SerialException, OSError, *_TERMIOS_ERROR) as exc:
             raise PortError("port %s failed while reading: %s" % (self.name, exc)) from exc
         return data
 
     def flush_input(self) -> None:
         try:
             self.ser.reset_input_buffer()
-        except (serial.SerialException, OSError):
+        except (serial.SerialException, OSError, *_TERMIOS_ERROR):
             pass  # some URL transports have no input queue to drop
 
     def set_lines(self, rts: bool | None = None, dtr: bool | None = None) -> None:
@@ -109,7 +137,7 @@ class Port:
                 self.ser.rts = rts
             if dtr is not None:
                 self.ser.dtr = dtr
-        except (OSError, serial.SerialException) as exc:
+        except (OSError, serial.SerialException, *_TERMIOS_ERROR) as exc:
             raise PortError("cannot drive RTS/DTR on %s: %s (a pty or adapter without modem lines?"
                             " use --enter manual)" % (self.name, getattr(exc, "strerror", None) or exc)
                             ) from exc
@@ -126,3 +154,12 @@ def _open_message(name: str, exc: serial.SerialException) -> str:
     if code == errno.EACCES:
         return "permission denied opening %s (join the 'dialout' group, or run with access)" % name
     return "cannot open port %s: %s" % (name, exc)
+
+
+def _settings_message(name: str, baud: int, parity: str, exc: Exception) -> str:
+    why = exc.args[1] if len(exc.args) > 1 else exc
+    frame = "8E1" if parity == "even" else "8N1"
+    if parity == "even" and is_pty(name):
+        return ("port %s refused %d baud %s: %s (a pseudo-terminal, such as the bootloader "
+                "simulator, carries no parity: use --parity none or auto)" % (name, baud, frame, why))
+    return "port %s refused %d baud %s: %s (check --baud and --parity)" % (name, baud, frame, why)

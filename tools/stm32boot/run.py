@@ -8,10 +8,10 @@ from pathlib import Path
 from tools.stm32boot import entry
 from tools.stm32boot.chip import STM32F405, Chip
 from tools.stm32boot.errors import (ChipError, FlashError, ImageError, LinkError, PortError,
-                                    VerifyError)
+                                    UsageError, VerifyError)
 from tools.stm32boot.image import load_image
 from tools.stm32boot.plan import Plan, make_plan
-from tools.stm32boot.port import Port
+from tools.stm32boot.port import Port, resolve_parity
 from tools.stm32boot.progress import Progress
 from tools.stm32boot.session import BLOCK, Session
 
@@ -21,7 +21,7 @@ class Options:
     port: str
     firmware: str | None
     baud: int = 115200
-    parity: str = "even"
+    parity: str = "auto"
     enter: str = "via-app"
     reset_map: str | None = None
     verify: bool = False
@@ -128,6 +128,8 @@ def _read_back(opts: Options, session: Session, progress: Progress, chip: Chip) 
 
 def run(opts: Options, progress: Progress, chip: Chip = STM32F405) -> int:
     rmap = entry.parse_reset_map(opts.reset_map)  # a bad --reset-map is reported before anything
+    if not opts.port and not opts.dry_run:
+        raise UsageError("--port PORT is required (only --dry-run opens no port)")
     plan = None
     if opts.read_back is None:
         if not opts.firmware:
@@ -141,7 +143,11 @@ def run(opts: Options, progress: Progress, chip: Chip = STM32F405) -> int:
     elif opts.dry_run:
         progress.info("dry run: would read %s bytes to %s" % (opts.length, opts.read_back))
         return 0
-    port = Port(opts.port, opts.baud, opts.parity)
+    parity = resolve_parity(opts.parity, opts.port)
+    if opts.parity == "auto" and parity == "none":
+        progress.info("port: %s is a pseudo-terminal, which carries no parity: talking 8N1"
+                      % opts.port)
+    port = Port(opts.port, opts.baud, parity)
     session = Session(port)
     with port:
         _connect(opts, port, session, progress, chip, rmap)
