@@ -90,3 +90,17 @@ def test_annotate_writes_a_png_per_image(images, tmp_path) -> None:
     assert line is not None and line.shape == src.shape
     assert (line != src).any(axis=2).sum() > 1000, "nothing drawn on the overlay"
     assert cv2.imread(str(out / "none.png")) is not None
+
+
+def test_a_directory_stands_for_the_images_in_it(images, tmp_path) -> None:
+    folder = images["line.png"].parent
+    r = run(str(folder))
+    assert r.returncode == 0, r.stderr
+    files = [json.loads(s)["file"] for s in r.stdout.splitlines()]
+    assert files == [str(folder / n) for n in ("line.png", "none.jpg", "red.png")]   # not notes.txt
+    (tmp_path / "empty").mkdir()
+    r = run(str(tmp_path / "empty"), str(images["line.png"]))
+    assert r.returncode == 1
+    assert [json.loads(s)["file"] for s in r.stdout.splitlines()] == [str(images["line.png"])]
+    assert r.stderr.strip() == ("firmware.vision: %s: a directory with no image files (.png, .jpg, "
+                                ".jpeg, .bmp, .tif, .tiff, .webp, .ppm, .pgm, .pnm)" % (tmp_path / "empty"))

@@ -1,6 +1,9 @@
 """`python -m firmware.vision [--config F] [--overlay F] [--color NAME] [--mode fast|paper]
 [--annotate DIR] IMAGE...`: run the line detector on image files.
 
+An IMAGE that is a directory stands for the image files in it (by suffix: IMAGE_SUFFIXES, sorted by
+name, not recursive); a directory with none is an error line like an unreadable file.
+
 Prints one JSON object per image per line: {"file","found","cx","cy","angle_deg","steering",
 "area_px","color"} (full-frame pixels, origin top-left; null where there is no line). A file that
 cannot be read as an image gets one error line on stderr and the exit status becomes 1; the other
@@ -21,6 +24,7 @@ from firmware.vision.annotate import draw_overlay
 from firmware.vision.detector import MODES, LineDetector, VisionError
 
 PROG = "firmware.vision"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pnm")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -30,7 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--color", metavar="NAME", help="colour profile to track (default: [vision] track)")
     p.add_argument("--mode", choices=sorted(MODES), help="detector (default: [vision] mode)")
     p.add_argument("--annotate", metavar="DIR", help="write a Fig. 8 style overlay PNG per image here")
-    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="an image file, or a directory of them")
     return p
 
 
@@ -44,6 +48,17 @@ def read_image(path: str) -> np.ndarray:
     if image is None:
         raise VisionError(f"{path}: not a readable image")
     return image
+
+
+def image_files(path: str) -> list[str]:
+    """[path], or the image files in a directory; raises VisionError for a directory with none."""
+    p = Path(path)
+    if not p.is_dir():
+        return [path]
+    found = sorted(str(f) for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file())
+    if not found:
+        raise VisionError(f"{path}: a directory with no image files ({', '.join(IMAGE_SUFFIXES)})")
+    return found
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,7 +78,14 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     written: set[str] = set()
     failed = 0
-    for path in args.images:
+    paths: list[str] = []
+    for arg in args.images:
+        try:
+            paths += image_files(arg)
+        except VisionError as exc:
+            print(f"{PROG}: {exc}", file=sys.stderr)
+            failed += 1
+    for path in paths:
         try:
             image = read_image(path)
         except VisionError as exc:
