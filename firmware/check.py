@@ -12,13 +12,16 @@ import argparse
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from firmware import protocol as P
 from firmware.config import Config, ConfigError, load_config
+from firmware.install import UNIT_PATH
 
 SNIFF_S = 0.5   # how long to listen for raw frames when HELLO does not come
+UNIT_FILE = Path(UNIT_PATH)     # where `python -m firmware install` puts the unit
 
 
 @dataclass
@@ -195,6 +198,14 @@ def _watch(cam, link, cfg: Config, seconds: float, rep: Report) -> None:
             rep.info("counters", "frames were dropped: check the baud rate, cable length and ground")
 
 
+def next_step(unit: Path = UNIT_FILE) -> str:
+    """What to do after a good check: enable the service, or install it first when it is not there."""
+    if unit.exists():
+        return "sudo systemctl enable --now ains"
+    return ("install the service (sudo .venv/bin/python -m firmware install), then "
+            "sudo systemctl enable --now ains; docs/deploy.md")
+
+
 def main(argv: list[str], command: str = "check") -> int:
     p = argparse.ArgumentParser(prog=f"python -m firmware {command}", description=(
         "Preflight: open the camera and the MCU link, wait for HELLO, report versions, frame rate "
@@ -225,5 +236,5 @@ def main(argv: list[str], command: str = "check") -> int:
     if rep.failed:
         print(f"{command}: FAILED: {', '.join(rep.failed)}", flush=True)
         return 1
-    print(f"{command}: all checks passed; next: sudo systemctl enable --now ains", flush=True)
+    print(f"{command}: all checks passed; next: {next_step()}", flush=True)
     return 0

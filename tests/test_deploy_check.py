@@ -15,6 +15,7 @@ import cv2
 import pytest
 
 from firmware import protocol as P
+from firmware.check import next_step
 from tests.synth_frames import line_frame
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -67,7 +68,15 @@ def test_check_passes_against_the_host_mcu(tmp_path: Path, frames: Path, host_mc
     assert telem and float(telem.group(1)) > 10 and telem.group(2) == "DISARMED", out   # never armed
     assert re.search(r"counters +computer: tx_frames \d+, .*rx_frames [1-9]\d*, rx_errors 0", out), out
     assert re.search(r"counters +MCU: frames_ok [1-9]", out), out
-    assert "all checks passed" in out
+    assert out.strip().splitlines()[-1] == "check: all checks passed; next: " + next_step()
+
+
+def test_next_step_installs_the_service_first_when_it_is_not_there(tmp_path: Path) -> None:
+    assert next_step(tmp_path / "ains.service") == (
+        "install the service (sudo .venv/bin/python -m firmware install), then "
+        "sudo systemctl enable --now ains; docs/deploy.md")
+    (tmp_path / "ains.service").write_text("[Unit]\n")
+    assert next_step(tmp_path / "ains.service") == "sudo systemctl enable --now ains"
 
 
 def test_missing_port_is_named(tmp_path: Path, frames: Path) -> None:
