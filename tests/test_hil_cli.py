@@ -43,3 +43,15 @@ def test_mission_with_a_typo_colour_is_one_line_and_a_usage_exit(tmp_path, capsy
     assert rc == 2
     assert _one_line(capsys) == ("hil_sim run: [mission] file: %s: steps[2].take: no colour profile "
                                  "named 'blu' (have blue, green, red, yellow)" % bad)
+
+
+def test_compare_progress_says_which_controller_of_how_many(tmp_path, capsys):
+    course = tmp_path / "short.json"
+    course.write_text('{"name": "short", "line_width_m": 0.05, "line_color": "yellow", '
+                      '"segments": [{"straight": 1.0}]}')
+    rc = cli.main(["--course", str(course), "--controllers", "ains,paper", "--out", str(tmp_path / "c")],
+                  "compare")
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert err.splitlines()[0].startswith("ains     1/2 [")
+    assert any(line.startswith("paper    2/2 [") for line in err.splitlines()), err

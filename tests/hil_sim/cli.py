@@ -27,6 +27,7 @@ from firmware.protocol import setpoint_units
 from tests.hil_sim.course import CourseError, load_course
 from tests.hil_sim.direct import CONTROLLERS, course_config, run_direct
 from tests.hil_sim.faults import FaultSpecError, parse_faults
+from tests.hil_sim.floor import floor_fields, floor_text
 
 DEFAULT_SPEED = 2.0
 BUILD = Path("build/sim")
@@ -118,6 +119,7 @@ def summary(rep: dict) -> str:
         f"{rep['speed_m_s']:g} m/s, vehicle {rep['mode']}, MCU {rep['mcu']}: {ok}",
         f"  distance {rep['distance_m']:.2f} m in {rep['time_s']:.2f} s (mean {rep['mean_speed_m_s']:.2f} m/s, "
         f"top {rep['top_speed_m_s']:.2f} m/s)",
+        *([floor_text(rep)] if "floor_s" in rep else []),
         f"  cross-track error: RMS {rep['rms_cte_m'] * 1000:.1f} mm, max {rep['max_cte_m'] * 1000:.1f} mm, "
         f"mean |e| {rep['mean_abs_cte_m'] * 1000:.1f} mm, off the tape {rep['off_line_pct']:.1f} % of the time",
         f"  line-lost events {rep['line_lost_events']}, path excess "
@@ -192,6 +194,8 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
                              progress=progress, workdir=workdir, link=link, clock=clock,
                              wait_arm=wait_arm)
     rep["wall_s"] = round(time.monotonic() - t0, 3)
+    rep.update(floor_fields(world.recorder.course, cfg.drive, world.vehicle.plant.grip_m_s2, rep,
+                            stops=world.delivery.stops()))
     return rep, world
 
 
@@ -729,24 +733,33 @@ def cmd_run(argv: list[str]) -> int:
 
 COMPARE_KEYS = ("completed", "distance_m", "off_line_pct", "time_s", "rms_cte_m", "max_cte_m",
                 "mean_abs_cte_m", "line_lost_events", "path_excess_pct", "mean_speed_m_s", "top_speed_m_s",
-                "end_reason", "mode", "mcu")
+                "end_reason", "mode", "mcu", "floor_s", "time_over_floor")
 
 
 def compare_table(rows: list[dict], course: str, speed: float) -> str:
     """The paper's table (distance, error %, time) plus our error figures, one row per controller."""
+    floor = rows[0].get("floor_s") if rows else None
     out = [f"# Controllers compared on `{course}` at {speed:g} m/s", "",
            "Error % = share of the run with the reference point off the tape (|cross-track error| > half "
-           "the tape width); see docs/hil.md.", "",
-           "| controller | completed | distance (m) | error % | time (m:ss.s) | RMS CTE (mm) | max CTE (mm) "
-           "| line-lost events | mean speed (m/s) | vehicle |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+           "the tape width); time / floor = time over the course's physical floor"
+           + (f" ({floor:.2f} s)" if floor is not None else "") + "; see docs/hil.md.", "",
+           "| controller | completed | distance (m) | error % | time (m:ss.s) | time / floor | RMS CTE (mm) "
+           "| max CTE (mm) | line-lost events | mean speed (m/s) | vehicle |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         m, s = divmod(r["time_s"], 60.0)
+        ratio = r.get("time_over_floor")
         out.append(f"| {r['controller']} | {'yes' if r['completed'] else 'no (' + r['end_reason'] + ')'} | "
                    f"{r['distance_m']:.1f} | {r['off_line_pct']:.1f} | {int(m)}:{s:04.1f} | "
+                   f"{'n/a' if ratio is None else format(ratio, '.3f')} | "
                    f"{r['rms_cte_m'] * 1000:.1f} | {r['max_cte_m'] * 1000:.1f} | {r['line_lost_events']} | "
                    f"{r['mean_speed_m_s']:.2f} | {r['mode']} |")
     return "\n".join(out) + "\n"
+
+
+def compare_label(name: str, i: int, n: int) -> str:
+    """The progress bar's label: which controller of how many is running."""
+    return f"{name:8s} {i}/{n}"
 
 
 def cmd_compare(argv: list[str]) -> int:
@@ -761,8 +774,8 @@ def cmd_compare(argv: list[str]) -> int:
         print(f"hil_sim compare: {exc}", file=sys.stderr)
         return 2
     rows = []
-    for name in names:
-        prog = Progress(f"{name:8s}", not args.quiet)
+    for i, name in enumerate(names, 1):
+        prog = Progress(compare_label(name, i, len(names)), not args.quiet)
         vehicle = args.vehicle
         if name == "ir" and vehicle == "process":
             vehicle = "inproc"

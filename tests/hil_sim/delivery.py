@@ -78,6 +78,16 @@ class Delivery:
                 self.stations.append((line, ms[0].at_m))
                 pos = ms[0].at_m
 
+    def stops(self) -> list[tuple[float, float]]:
+        """(distance along the route, dwell s) of every station the mission should stop at."""
+        from firmware import mission as M
+        if self.mission is None:
+            return []
+        lines = Lines(self.course)
+        dwells = [st.dwell_s for st in self.mission.steps if st.kind == M.STATION]
+        return [(lines.route_offset(self.route, line, at), dwell)
+                for (line, at), dwell in zip(self.stations, dwells)]
+
     def outcome(self, rec) -> dict:
         """Stations reached, signed stop positions (+ = past the marker, along the path), path taken."""
         t = np.asarray(rec.t)
