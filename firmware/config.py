@@ -87,8 +87,9 @@ class VisionConfig:
 
 @dataclass(frozen=True)
 class SteeringConfig:
-    input_range_deg: tuple[float, float] = rng(-180.0, 180.0, length=2, distinct=True)
-    output_range_deg: tuple[float, float] = rng(-90.0, 90.0, length=2, distinct=True)
+    # [min, max]: a reversed pair would silently mirror the steering, so it is refused
+    input_range_deg: tuple[float, float] = rng(-180.0, 180.0, length=2, distinct=True, ordered=True)
+    output_range_deg: tuple[float, float] = rng(-90.0, 90.0, length=2, distinct=True, ordered=True)
 
 
 @dataclass(frozen=True)
