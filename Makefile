@@ -12,10 +12,13 @@ all: test
 deps:
 	@bash tools/install_deps.sh
 
+# pip's own progress (Collecting ..., Downloading ..., a bar on a terminal): the first run
+# downloads OpenCV, numpy, matplotlib and the test tools, a few minutes on a slow line.
 $(STAMP): pyproject.toml
+	@echo "setting up $(VENV): the Python packages of pyproject.toml (first run: a few minutes)"
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install --progress-bar on --upgrade pip
+	$(PY) -m pip install --progress-bar on -e '.[test]'
 	@touch $@
 
 setup: deps $(STAMP) mcu
