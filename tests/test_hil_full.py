@@ -1,9 +1,12 @@
 """The full HIL run: the vehicle program in its own process (sim camera + clock over the sim bridge)
 and the MCU host build in lockstep, through the link proxy."""
+import re
+from pathlib import Path
+
 import pytest
 
 from firmware.config import load_config
-from tests.hil_sim.cli import run_once
+from tests.hil_sim.cli import run_once, summary
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 
@@ -67,6 +70,25 @@ def test_make_sim_default_run_completes_the_default_course(tmp_path):
     assert rep["line_lost_events"] == 0 and rep["mcu_faults"] == 0 and rep["slide_s"] == 0.0
     assert rep["rms_cte_m"] <= 0.015
     assert rep["top_speed_m_s"] > 1.9
+    # docs/hil.md quotes what `make sim` prints; the boot's wall-clock exchanges make runs differ a little
+    assert_docs_quote(rep)
+
+
+def assert_docs_quote(rep) -> None:
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "hil.md").read_text()
+    head = summary(rep).splitlines()[0]
+    assert "\n" + head + "\n" in docs, "docs/hil.md does not quote make sim's first line: " + head
+    block = docs[docs.index(head):]
+    quoted = {k: float(re.search(pattern, block).group(1)) for k, pattern in (
+        ("time_s", r"in ([0-9.]+) s \(mean"), ("mean_speed_m_s", r"\(mean ([0-9.]+) m/s"),
+        ("floor_s", r"floor ([0-9.]+) s"), ("time_over_floor", r"time over floor ([0-9.]+)"),
+        ("rms_mm", r"RMS ([0-9.]+) mm"), ("max_mm", r"max ([0-9.]+) mm"))}
+    assert quoted["floor_s"] == pytest.approx(rep["floor_s"], abs=0.005)
+    assert quoted["time_s"] == pytest.approx(rep["time_s"], rel=0.01)
+    assert quoted["time_over_floor"] == pytest.approx(rep["time_over_floor"], abs=0.015)
+    assert quoted["mean_speed_m_s"] == pytest.approx(rep["mean_speed_m_s"], abs=0.02)
+    assert quoted["rms_mm"] == pytest.approx(rep["rms_cte_m"] * 1000, abs=0.3)
+    assert quoted["max_mm"] == pytest.approx(rep["max_cte_m"] * 1000, abs=2.0)
 
 
 def test_byte_corruption_and_loss_are_ridden_out(tmp_path):
