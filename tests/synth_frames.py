@@ -10,7 +10,8 @@
 The line is drawn row by row: its centre at row y is
     x(y) = width/2 + offset + tan(angle_deg)·u + curvature·u²,   u = (height − 1) − y  (rows up from the bottom)
 and its width tapers linearly from `line_width` at the bottom row to `top_width` at the top row,
-as perspective does. Degradations are applied in the order a camera would: lighting gradient,
+as perspective does. `dashes` draws the line only in the given row spans (dashed or broken tape;
+`dash_spans` makes a perspective-shortened pattern). Degradations are applied in the order a camera would: lighting gradient,
 motion blur, sensor noise.
 
     frames = [tape_frame((40, 200, 220), gain=0.8, gradient=0.2, seed=s) for s in range(3)]
@@ -95,6 +96,7 @@ def line_frame(width: int = 640, height: int = 480, *, color: str | Sequence[int
                line: bool = True, line_width: float = 40.0, top_width: float | None = None,
                offset: float = 0.0, angle_deg: float = 0.0, curvature: float = 0.0,
                y_top: int = 0, y_bottom: int | None = None,
+               dashes: Sequence[tuple[int, int]] | None = None,
                floor: Sequence[int] = FLOOR, distractors: Sequence[dict] = (),
                gradient: float = 0.0, gradient_axis: str = "x",
                motion_blur: int = 0, motion_angle_deg: float = 90.0,
@@ -106,6 +108,8 @@ def line_frame(width: int = 640, height: int = 480, *, color: str | Sequence[int
     motion_blur     length in pixels of a linear motion-blur kernel (0 = none) along
                     `motion_angle_deg` (90 = vertical, the blur of driving forward)
     noise           standard deviation of additive Gaussian sensor noise, in grey levels
+    dashes          (top, bottom) row spans, inclusive, where the tape is drawn (None = everywhere
+                    between y_top and y_bottom)
     """
     frame = np.empty((height, width, 3), np.uint8)
     frame[:] = np.asarray(floor, np.uint8)
@@ -119,6 +123,11 @@ def line_frame(width: int = 640, height: int = 480, *, color: str | Sequence[int
         top_w = line_width if top_width is None else top_width
         widths = top_w + (line_width - top_w) * rows / max(1, height - 1)
         on = (rows >= y_top) & (rows <= y_bottom)
+        if dashes is not None:
+            drawn = np.zeros(height, bool)
+            for top, bottom in dashes:
+                drawn[max(0, top):bottom + 1] = True
+            on &= drawn
         cols = np.arange(width)[None, :] + 0.5         # pixel centres
         left = (centre_all - widths / 2)[:, None]
         right = (centre_all + widths / 2)[:, None]
@@ -152,6 +161,23 @@ def line_frame(width: int = 640, height: int = 480, *, color: str | Sequence[int
         rng = np.random.default_rng(seed)
         frame = np.clip(frame + rng.normal(0.0, noise, frame.shape), 0, 255).astype(np.uint8)
     return Scene(frame=np.ascontiguousarray(frame), mask=mask, centre_x=centre)
+
+
+def dash_spans(dash: float, gap: float, *, height: int = 480, shrink: float = 0.75,
+               phase: float = 0.0) -> list[tuple[int, int]]:
+    """Row spans (top, bottom) of a dashed tape seen in perspective, bottom dash first.
+
+    The bottom dash is `dash` rows long and starts `phase` rows above the bottom row, followed by
+    a `gap`-row gap; each further dash and gap is `shrink` times the one below it, as far tape looks
+    shorter.
+    """
+    spans, bottom, scale = [], int(round((height - 1) - phase)), 1.0
+    while bottom >= 0 and scale * dash >= 1:
+        top = bottom - int(round(scale * dash)) + 1
+        spans.append((max(0, top), int(bottom)))
+        bottom = top - 1 - int(round(scale * gap))
+        scale *= shrink
+    return spans
 
 
 def motion_kernel(length: int, angle_deg: float) -> np.ndarray:

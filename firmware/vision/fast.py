@@ -10,6 +10,11 @@ What it does differently, and why (figures in docs/vision.md):
 - Connected components with stats (8-connected, like the contour follower): the largest component
   is the paper's largest external contour. Its holes are filled (a flood from outside, in its
   bounding box), because the paper's contour moments count them as line.
+- Dashed or broken tape: the tracked colour's mask is first dilated along the columns (a tall, thin
+  kernel, `JOIN_FRACTION` of the ROI height), so dashes of one line that lie one above the other
+  are labelled as one group; the largest group is chosen and its own (undilated) samples are
+  measured. The line's dashes then count together, as a solid tape would, instead of the largest
+  single dash winning (which can be a far pair of merged dashes off to the side).
 - The centroid and the band centroids come from two small matrix products over the filled
   component's mask, using each sample's true full-frame position.
 Every output array is preallocated and written via `dst=`/`out=`. The only per-call objects are the
@@ -28,6 +33,10 @@ from firmware.vision.roi import band_of_rows
 _AREA = cv2.CC_STAT_AREA
 _CCL = getattr(cv2, "CCL_BBDT", cv2.CCL_DEFAULT)   # the block-based labeller measured fastest here
 _FLOOD_OUTSIDE = 4 | cv2.FLOODFILL_MASK_ONLY | (1 << 8)   # 4-connected, mark the mask with 1
+# Dashes of the tracked line up to this fraction of the ROI height apart are joined: with the
+# default camera a third of the frame (160 px) holds a 5 cm gap at the bottom edge (~140 px).
+JOIN_FRACTION = 1 / 3
+JOIN_SIDE_PX = 32   # ... when the next dash starts up to this far to the side (slanted, curving)
 
 
 class FastPipeline:
@@ -56,6 +65,14 @@ class FastPipeline:
         self._hsv = np.empty((sh, sw, 3), np.uint8)
         self._mask = np.empty((sh, sw), np.uint8)
         self._mask2 = np.empty((sh, sw), np.uint8)
+        self._joined = np.empty((sh, sw), np.uint8)       # the tracked line's joined dashes (255)
+        self._reach = np.empty((sh, sw), np.uint8)        # the joined region, dilated
+        self._box = [0, 0, 0, 0]                          # the joined region's x0, y0, x1, y1
+        self._box_wh = [0, 0, 0, 0]                       # ... as x, y, w, h
+        self._join_min = v.min_area_px / 4.0 / (s * s)    # samples
+        self._join_reach = (round(JOIN_SIDE_PX / s), max(1, round(sh * JOIN_FRACTION)))   # ±x, ±y
+        self._join_kernel = np.ones((2 * self._join_reach[1] + 1, 2 * self._join_reach[0] + 1),
+                                    np.uint8)
         self._labels = np.empty((sh, sw), np.int32)
         self._labels_other = np.empty((sh, sw), np.int32)
         self._sel = np.empty((sh, sw), np.uint8)
@@ -86,7 +103,8 @@ class FastPipeline:
                                         self._bandsums[:, 2])
         self._bands: np.ndarray | None = None
         self._bx = self._by = self._b0
-        self._label = 0   # the tracked component in _labels (0 = none)
+        self._label = 0   # the tracked component in _labels (0 = none); with dashes joined, _joined
+        self._joined_last = False
 
     def run(self, frame: np.ndarray, det: Detection) -> None:
         """Detect every profile in `frame` (BGR) and fill `det` (not its angle or steering)."""
@@ -94,27 +112,37 @@ class FastPipeline:
         cv2.remap(frame[y:y + h, x:x + w], self._map, None, cv2.INTER_NEAREST, dst=self._small)
         cv2.cvtColor(self._small, cv2.COLOR_BGR2HSV, dst=self._hsv)
         res = det.profiles[self._track]
-        self._label = self._largest(self._track, self._labels, res, det.bands)
+        self._joined_last = False
+        self._label = self._largest(self._track, self._mask, self._labels, res, det.bands)
         det.found, det.cx, det.cy, det.area_px = res.found, res.cx, res.cy, res.area_px
         for name in self._others:
-            self._largest(name, self._labels_other, det.profiles[name], None)
+            self._largest(name, self._mask, self._labels_other, det.profiles[name], None)
 
-    def _largest(self, name: str, labels: np.ndarray, res: ProfileResult,
+    def _largest(self, name: str, mask: np.ndarray, labels: np.ndarray, res: ProfileResult,
                  bands: np.ndarray | None) -> int:
-        """Label one profile's mask, fill `res` (and `bands`) from its largest component; its label."""
+        """Label one profile's mask, fill `res` (and `bands`) from its largest component; its label.
+
+        For the tracked profile (`bands` given) the largest component brings the dashes joined to
+        it along the columns (`_join`); marker colours keep the plain largest blob.
+        """
         ranges = self._ranges[name]
-        cv2.inRange(self._hsv, ranges[0][0], ranges[0][1], dst=self._mask)
+        cv2.inRange(self._hsv, ranges[0][0], ranges[0][1], dst=mask)
         if len(ranges) == 2:   # red: the hue wraps round 0, two ranges OR-ed
             cv2.inRange(self._hsv, ranges[1][0], ranges[1][1], dst=self._mask2)
-            cv2.bitwise_or(self._mask, self._mask2, dst=self._mask)
-        if not cv2.countNonZero(self._mask):
+            cv2.bitwise_or(mask, self._mask2, dst=mask)
+        if not cv2.countNonZero(mask):
             n = 0   # nothing of this colour: skip the labelling
         else:
             n, _, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
-                self._mask, 8, cv2.CV_32S, _CCL, labels)
+                mask, 8, cv2.CV_32S, _CCL, labels)
         k = 1 + int(stats[1:, _AREA].argmax()) if n > 1 else 0
         if k:
-            self._fill_holes(self._mask if n == 2 else labels, k, stats[k])
+            if n == 2:   # one component: the mask is k
+                self._fill_holes(mask, k, stats[k])
+            elif bands is not None and stats[k, _AREA] >= self._join_min:
+                self._joined_last = self._join(labels, stats, k)
+            else:
+                self._fill_holes(labels, k, stats[k])
             total = self._sums(bands)
             area = float(total[1]) / 255.0 * self._cell_area
         if not k or area < self._min_area:
@@ -128,19 +156,67 @@ class FastPipeline:
         res.area_px = area
         return k
 
-    def _fill_holes(self, labels: np.ndarray, k: int, box: np.ndarray) -> None:
+    def _join(self, labels: np.ndarray, stats: np.ndarray, k: int) -> np.ndarray:
+        """Component k and the dashes joined to it along the columns into `_joined`, holes filled into
+        `_sel`; True when any dash was joined.
+
+        A component of at least a quarter of `min_area_px` (a dash, not a sensor-noise speck that
+        could chain across the floor) joins when it overlaps the region dilated by a tall, thin
+        kernel; the region grows until nothing more joins. Components whose bounding box is out
+        of reach are skipped without touching the image, so clutter far from the line costs
+        almost nothing. The gaps between dashes are never added.
+        """
+        region = self._joined
+        cv2.compare(labels, k, cv2.CMP_EQ, dst=region)
+        box = self._box
+        box[0], box[1] = stats[k, 0], stats[k, 1]
+        box[2], box[3] = stats[k, 0] + stats[k, 2], stats[k, 1] + stats[k, 3]
+        hw, hh = self._join_reach
+        taken = {0, k}
+        grew = True
+        while grew:
+            grew = False
+            reach_ready = False
+            for j in np.flatnonzero(stats[:, _AREA] >= self._join_min):
+                j = int(j)
+                if j in taken:
+                    continue
+                x, y, w, h = (int(v) for v in stats[j, :4])
+                if x > box[2] + hw or x + w < box[0] - hw or y > box[3] + hh or y + h < box[1] - hh:
+                    continue   # out of reach of the region's box
+                if not reach_ready:
+                    cv2.dilate(region, self._join_kernel, dst=self._reach)
+                    reach_ready = True
+                cv2.compare(labels, j, cv2.CMP_EQ, dst=self._sel)
+                cv2.bitwise_and(self._sel, self._reach, dst=self._mask2)
+                if cv2.countNonZero(self._mask2):
+                    cv2.bitwise_or(region, self._sel, dst=region)
+                    taken.add(j)
+                    box[0], box[1] = min(box[0], x), min(box[1], y)
+                    box[2], box[3] = max(box[2], x + w), max(box[3], y + h)
+                    grew = True
+        self._box_wh[0], self._box_wh[1] = box[0], box[1]
+        self._box_wh[2], self._box_wh[3] = box[2] - box[0], box[3] - box[1]
+        self._fill_holes(region, 1, self._box_wh)
+        return len(taken) > 2
+
+    def _fill_holes(self, labels: np.ndarray, k: int, box: np.ndarray,
+                    mask: np.ndarray | None = None) -> None:
         """Component k with its holes filled into `_sel` (255): the region inside its outer border.
 
         The paper takes the moments of the external contour, so holes (worn tape, glare) count as
         line. Everything in k's bounding box that a 4-connected flood from outside cannot reach is
         inside k's outer border (8-connected foreground, 4-connected background, as the contour
-        follower sees it). `labels` may be the mask itself when k is its only component.
+        follower sees it). `labels` may be the mask itself when k is its only component; with
+        `mask`, label k is cut to the mask's samples (the gaps between joined dashes stay open).
         """
         bx, by, bw, bh = int(box[0]), int(box[1]), int(box[2]), int(box[3])
         if labels.dtype == np.uint8:
             np.copyto(self._pad_inner, labels)
         else:
             cv2.compare(labels, k, cv2.CMP_EQ, dst=self._pad_inner)
+            if mask is not None:
+                cv2.bitwise_and(self._pad_inner, mask, dst=self._pad_inner)
         window = self._pad[by:by + bh + 2, bx:bx + bw + 2]   # the box and a 1-sample ring
         flood = self._flood[0:bh + 4, 0:bw + 4]
         flood.fill(0)
@@ -174,7 +250,10 @@ class FastPipeline:
         """The tracked blob's outline in full-frame pixels, at the sampling grid (allocates)."""
         if not self._label:
             return []
-        cv2.compare(self._labels, self._label, cv2.CMP_EQ, dst=self._sel)   # _sel may hold another profile
+        if self._joined_last:
+            np.copyto(self._sel, self._joined)   # _sel may hold another profile
+        else:
+            cv2.compare(self._labels, self._label, cv2.CMP_EQ, dst=self._sel)
         contours, _ = cv2.findContours(self._sel, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         s = self._step
         origin = np.array([self._roi[0] + s // 2, self._roi[1] + s // 2], np.int32)
