@@ -29,7 +29,7 @@ DASHED = {
 
 
 def _largest_dash_centroid(mask: np.ndarray) -> tuple[float, float]:
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     k = 1 + int(stats[1:, cv2.CC_STAT_AREA].argmax())
     ys, xs = np.nonzero(labels == k)
     return float(xs.mean()), float(ys.mean())

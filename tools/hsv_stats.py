@@ -65,10 +65,10 @@ def fit_range(hsv_pixels: np.ndarray, k: float = 2.5, v_margin: float = 0.0) -> 
     if hsv_pixels.shape[0] == 0:
         raise ValueError("no sample pixels")
     v = linear(hsv_pixels[:, 2], k)
-    if v_margin:
+    if v_margin:   # rounded once, after the margin, so mean ± k·σ ± margin·mean is the bound
         pad = v_margin * v.mean
-        v = ChannelStats(v.mean, v.std, int(max(0, math.floor(v.lo - pad))),
-                         int(min(255, math.ceil(v.hi + pad))))
+        v = ChannelStats(v.mean, v.std, int(max(0, math.floor(v.mean - k * v.std - pad))),
+                         int(min(255, math.ceil(v.mean + k * v.std + pad))))
     return HsvRange(circular_hue(hsv_pixels[:, 0], k), linear(hsv_pixels[:, 1], k),
                     v, k, int(hsv_pixels.shape[0]))
 
