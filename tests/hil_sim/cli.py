@@ -23,7 +23,7 @@ from pathlib import Path
 
 from firmware.config import ConfigError, load_config, replace
 from firmware.hal.sim_shm import SimBridgeError
-from firmware.protocol import setpoint_units
+from firmware.protocol import fault_names, setpoint_units
 from tests.hil_sim.course import CourseError, load_course
 from tests.hil_sim.direct import CONTROLLERS, course_config, run_direct
 from tests.hil_sim.faults import FaultSpecError, parse_faults
@@ -91,13 +91,14 @@ class Progress:
     def __call__(self, world) -> None:
         if not self.enabled:
             return
-        r, L = world.recorder, world.course.length_m
+        r = world.recorder
+        L = r.course.length_m   # the route measured on (a mission's branches included), not the main line
         s = r.s[-1] if r.s else 0.0
         pct = int(100 * s / L)
         if not self.tty and pct < self._last_pct + 10:
             return              # a log file gets a line every 10 %, a terminal a live bar
         self._last_pct = pct
-        filled = int(30 * s / L)
+        filled = min(30, max(0, int(30 * s / L)))
         cte = abs(r.cte[-1]) * 1000 if r.cte else 0.0
         line = (f"{self.label} [{'#' * filled}{'.' * (30 - filled)}] {s:6.1f}/{L:.1f} m  "
                 f"t={world.t_s:6.1f} s  v={world.vehicle.speed:4.2f} m/s  cte={cte:5.1f} mm  "
@@ -111,6 +112,14 @@ class Progress:
             sys.stderr.flush()
 
 
+def mcu_fault_text(now: int, seen: int | None = None) -> str:
+    """'0x0004 COMMAND_TIMEOUT' (names from firmware.protocol), and the bits seen during the run."""
+    text = f"0x{now:04x} {fault_names(now)}" if now else "0x0000"
+    if seen and seen != now:
+        text += f" (seen during the run: 0x{seen:04x} {fault_names(seen)})"
+    return text
+
+
 def summary(rep: dict) -> str:
     ok = "COMPLETED" if rep["completed"] else f"NOT COMPLETED ({rep['end_reason']})"
     lines = [
@@ -122,7 +131,8 @@ def summary(rep: dict) -> str:
         f"mean |e| {rep['mean_abs_cte_m'] * 1000:.1f} mm, off the tape {rep['off_line_pct']:.1f} % of the time",
         f"  line-lost events {rep['line_lost_events']}, path excess "
         + (f"{rep['path_excess_pct']:+.2f} %" if rep.get("path_excess_pct") is not None else "n/a")
-        + f", MCU faults 0x{rep['mcu_faults']:04x}, slide {rep['slide_s']:.2f} s",
+        + f", MCU faults {mcu_fault_text(rep['mcu_faults'], rep.get('mcu_faults_seen'))}, "
+        f"slide {rep['slide_s']:.2f} s",
     ]
     if rep.get("mission"):                   # docs/missions.md
         errs = ", ".join("n/a" if e is None else f"{e * 1000:+.1f}" for e in rep["stop_errors_m"])
