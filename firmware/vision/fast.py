@@ -10,11 +10,13 @@ What it does differently, and why (figures in docs/vision.md):
 - Connected components with stats (8-connected, like the contour follower): the largest component
   is the paper's largest external contour. Its holes are filled (a flood from outside, in its
   bounding box), because the paper's contour moments count them as line.
-- Dashed or broken tape: the tracked colour's mask is first dilated along the columns (a tall, thin
-  kernel, `JOIN_FRACTION` of the ROI height), so dashes of one line that lie one above the other
-  are labelled as one group; the largest group is chosen and its own (undilated) samples are
-  measured. The line's dashes then count together, as a solid tape would, instead of the largest
-  single dash winning (which can be a far pair of merged dashes off to the side).
+- Dashed or broken tape: when the tracked colour has more than one component, the dashes within
+  reach of the largest one along the line (a tall, thin dilation: `JOIN_FRACTION` of the ROI height
+  above and below, `JOIN_SIDE_PX` aside) join it, repeatedly, and their own samples (not the gaps)
+  are measured. The line's dashes then count together, as the same tape drawn solid would, instead
+  of the largest single dash deciding (a near dash under a bend, a far pair merged by distance).
+  A solid line alone is one component and skips this. The join keeps a few small Python objects
+  per blob of clutter (a list and a set of labels), never anything image-sized.
 - The centroid and the band centroids come from two small matrix products over the filled
   component's mask, using each sample's true full-frame position.
 Every output array is preallocated and written via `dst=`/`out=`. The only per-call objects are the
@@ -103,8 +105,8 @@ class FastPipeline:
                                         self._bandsums[:, 2])
         self._bands: np.ndarray | None = None
         self._bx = self._by = self._b0
-        self._label = 0   # the tracked component in _labels (0 = none); with dashes joined, _joined
-        self._joined_last = False
+        self._label = 0   # the tracked component in _labels (0 = none)
+        self._joined_last = False   # dashes were joined to it: the tracked blob is `_joined`
 
     def run(self, frame: np.ndarray, det: Detection) -> None:
         """Detect every profile in `frame` (BGR) and fill `det` (not its angle or steering)."""
@@ -156,7 +158,7 @@ class FastPipeline:
         res.area_px = area
         return k
 
-    def _join(self, labels: np.ndarray, stats: np.ndarray, k: int) -> np.ndarray:
+    def _join(self, labels: np.ndarray, stats: np.ndarray, k: int) -> bool:
         """Component k and the dashes joined to it along the columns into `_joined`, holes filled into
         `_sel`; True when any dash was joined.
 
@@ -172,13 +174,13 @@ class FastPipeline:
         box[0], box[1] = stats[k, 0], stats[k, 1]
         box[2], box[3] = stats[k, 0] + stats[k, 2], stats[k, 1] + stats[k, 3]
         hw, hh = self._join_reach
+        candidates = np.flatnonzero(stats[:, _AREA] >= self._join_min).tolist()   # a few blobs
         taken = {0, k}
         grew = True
         while grew:
             grew = False
             reach_ready = False
-            for j in np.flatnonzero(stats[:, _AREA] >= self._join_min):
-                j = int(j)
+            for j in candidates:
                 if j in taken:
                     continue
                 x, y, w, h = (int(v) for v in stats[j, :4])
@@ -200,23 +202,20 @@ class FastPipeline:
         self._fill_holes(region, 1, self._box_wh)
         return len(taken) > 2
 
-    def _fill_holes(self, labels: np.ndarray, k: int, box: np.ndarray,
-                    mask: np.ndarray | None = None) -> None:
+    def _fill_holes(self, labels: np.ndarray, k: int, box) -> None:
         """Component k with its holes filled into `_sel` (255): the region inside its outer border.
 
         The paper takes the moments of the external contour, so holes (worn tape, glare) count as
         line. Everything in k's bounding box that a 4-connected flood from outside cannot reach is
         inside k's outer border (8-connected foreground, 4-connected background, as the contour
-        follower sees it). `labels` may be the mask itself when k is its only component; with
-        `mask`, label k is cut to the mask's samples (the gaps between joined dashes stay open).
+        follower sees it). `labels` may be a 0/255 mask holding only k (the sole component, or
+        the joined dashes).
         """
         bx, by, bw, bh = int(box[0]), int(box[1]), int(box[2]), int(box[3])
         if labels.dtype == np.uint8:
             np.copyto(self._pad_inner, labels)
         else:
             cv2.compare(labels, k, cv2.CMP_EQ, dst=self._pad_inner)
-            if mask is not None:
-                cv2.bitwise_and(self._pad_inner, mask, dst=self._pad_inner)
         window = self._pad[by:by + bh + 2, bx:bx + bw + 2]   # the box and a 1-sample ring
         flood = self._flood[0:bh + 4, 0:bw + 4]
         flood.fill(0)
