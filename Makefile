@@ -31,7 +31,7 @@ bench: setup
 
 sim: $(STAMP)
 	$(MAKE) -C mcu host
-	$(PY) -m tests.hil_sim run --report build/sim/report.json --plot build/sim/run.png
+	$(PY) -m tests.hil_sim run --report build/sim/report.json --plot build/sim/run.png $(if $(CONSOLE),--console $(CONSOLE))
 
 clean:
 	rm -rf build mcu/build

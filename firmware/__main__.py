@@ -178,6 +178,17 @@ def _gcs(cfg: Config, overlay):
     return GcsLink(cfg, LoopPort(), overlay=overlay)
 
 
+def _console(cfg: Config, loop, overlay):
+    """The browser console (docs/console.md): the loop's frame tap, the shared tuning path."""
+    from firmware.console import ConsoleServer
+    from firmware.taps import FrameTap
+    from firmware.tuning import Tuner
+    if loop.p.frame_tap is None:
+        loop.p.frame_tap = FrameTap(4, cfg.camera.height, cfg.camera.width)
+    tuner = Tuner(cfg, cfg.console.param_file or cfg.gcs.param_file or overlay)
+    return ConsoleServer(cfg, loop.snapshots, loop.commands, loop.p.frame_tap, tuner)
+
+
 def run(argv: list[str]) -> int:
     args = _parse(argv)
     setup_logging(logging.WARNING if args.quiet else logging.INFO)
@@ -208,9 +219,27 @@ def run(argv: list[str]) -> int:
             log.error("start: %s", exc)
             release(loop, "start failed")
             return 1
+    console = None
+    if cfg.console.enabled:
+        from firmware.console import ConsoleError
+        from firmware.tuning import TuningError
+        try:
+            console = _console(cfg, loop, args.overlay)
+            console.start()
+        except (ConsoleError, TuningError) as exc:
+            log.error("start: console: %s", exc)
+            if gcs is not None:
+                gcs.stop()
+            release(loop, "start failed")
+            return 1
+        log.info("console: %s", console.url)
     signal.signal(signal.SIGTERM, lambda signum, frame: loop.commands.stop())
     signal.signal(signal.SIGINT, lambda signum, frame: loop.commands.stop())
-    return _run_loop(loop, gcs, args)
+    try:
+        return _run_loop(loop, gcs, args)
+    finally:
+        if console is not None:
+            console.stop()
 
 
 def _run_loop(loop, gcs, args) -> int:

@@ -203,6 +203,23 @@ class MissionConfig:
 
 
 @dataclass(frozen=True)
+class ConsoleConfig:
+    enabled: bool = field()
+    bind: str = field()
+    port: int = rng(1, 65535)
+    password: str = field()
+    session_s: float = rng(1.0, 30 * 86400.0)
+    frame_hz: float = rng(0.5, 30.0)
+    telemetry_hz: float = rng(1.0, 50.0)
+    jpeg_quality: int = rng(10, 100)
+    view_width: int = rng(80, 1920)
+    bad_logins: int = rng(1, 100)
+    lockout_s: float = rng(1.0, 3600.0)
+    view_without_login: bool = field()
+    param_file: str = field()
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig
     vision: VisionConfig
@@ -214,6 +231,7 @@ class Config:
     gcs: GcsConfig
     control: ControlConfig
     mission: MissionConfig
+    console: ConsoleConfig
     sources: tuple[str, ...] = ()   # the files this was loaded from, defaults first
 
     @property
@@ -369,6 +387,9 @@ def _cross_checks(cfg: Config, origin: dict, default_path: str) -> None:
         fail("vision.roi", f"{list(v.roi)} does not fit a {cam.width}x{cam.height} frame")
     if cfg.mission.marker_color not in v.colors:
         fail("mission.marker_color", f"no colour profile named {cfg.mission.marker_color!r}")
+    if cfg.console.enabled and not cfg.console.password:
+        fail("console.password", "the console is enabled but no password is set (set one, or "
+                                 "enabled = false)")
     d = cfg.drive
     if d.servo_min_us >= d.servo_max_us:
         fail("drive.servo_min_us", f"min {d.servo_min_us} >= max {d.servo_max_us}")

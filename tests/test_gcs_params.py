@@ -8,7 +8,7 @@ import pytest
 
 from firmware.config import load_config
 from firmware.gcs import PARAMS, GcsError, GcsLink, ParamStore
-from firmware.gcs.overlay import set_keys
+from firmware.overlay import set_keys
 from firmware.gcs.params import as_float32
 from tests.test_gcs_support import Gcs, VehicleDouble, gcs_config, mav, wait_until
 

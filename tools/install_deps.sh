@@ -17,6 +17,7 @@ fi
 need stm32flash stm32flash
 need socat socat
 need systemd-analyze systemd
+need chromium chromium          # the browser console's tests (Playwright drives the system Chromium)
 [ -z "$pkgs" ] && exit 0
 if [ "$(id -u)" != 0 ]; then
     echo "install_deps: missing Debian packages:$pkgs (not root: install them with apt-get)" >&2

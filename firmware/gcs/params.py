@@ -1,25 +1,22 @@
 """The MAVLink parameter table: 16-character ids ↔ tunable config keys, validated and persisted.
 
-A PARAM_SET is checked exactly as a restart would check it: the overlay file with the new value is
-written to a temp file and loaded with `firmware.config.load_config`; what the loader refuses is
-refused (with its message), what it accepts is renamed over the param file (atomic) and handed to
-the loop. So a value that is live is also one the next boot accepts.
+A PARAM_SET is checked exactly as a restart would check it (firmware/tuning.py, the path the browser
+console uses too): what the loader refuses is refused (with its message), what it accepts is saved
+atomically to the param file and handed to the loop. So a value that is live is also one the next
+boot accepts.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
-import os
 import struct
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from firmware.config import Config, ConfigError, load_config
+from firmware.config import Config
+from firmware.tuning import Tuner, TuningError, get_key
 
 from .errors import GcsError
-from .overlay import set_keys
 
 
 @dataclass(frozen=True)
@@ -60,13 +57,6 @@ PARAMS: tuple[ParamDef, ...] = (
 )
 
 
-def _cfg_get(cfg: Config, dotted: str) -> Any:
-    node: Any = cfg
-    for part in dotted.split("."):
-        node = node[part] if isinstance(node, dict) else getattr(node, part)
-    return node
-
-
 def as_float32(x: float) -> float:
     return struct.unpack("<f", struct.pack("<f", x))[0]
 
@@ -87,32 +77,28 @@ def label(dotted: str) -> str:
 
 
 class ParamStore:
-    """Current values, validation and persistence of the parameters. Used by the link thread only."""
+    """Current values, validation and persistence of the parameters. Used by the link thread only;
+    the checking and saving is firmware/tuning.py's, shared with the browser console."""
 
     def __init__(self, cfg: Config, param_file: str | Path | None) -> None:
-        self.cfg = cfg
-        if not param_file and len(cfg.sources) == 3:
-            param_file = cfg.sources[2]      # load_config(path, overlay): the last one is the overlay
-        self.param_file = Path(param_file) if param_file else None
-        extras = [s for s in cfg.sources[1:]
-                  if self.param_file is None or Path(s).resolve() != self.param_file.resolve()]
-        if len(extras) > 1:
-            raise GcsError(f"[gcs] param_file {str(self.param_file)!r}: the vehicle was started with "
-                           f"{extras[0]!r} and overlay {extras[1]!r}; param_file must be the overlay "
-                           f"(or empty)")
-        self.base = extras[0] if extras else None
-        self.text = ""
-        if self.param_file is not None and self.param_file.exists():
-            try:
-                self.text = self.param_file.read_text(encoding="utf-8")
-            except (OSError, UnicodeDecodeError) as exc:
-                raise GcsError(f"[gcs] param_file {str(self.param_file)!r}: cannot read: {exc}") from None
+        try:
+            self._tuner = Tuner(cfg, param_file)
+        except TuningError as exc:
+            raise GcsError(f"[gcs] {exc}") from None
         self.ids = [p.pid for p in PARAMS]
         self._index = {p.pid: i for i, p in enumerate(PARAMS)}
 
     @property
+    def cfg(self) -> Config:
+        return self._tuner.cfg
+
+    @property
+    def param_file(self) -> Path | None:
+        return self._tuner.param_file
+
+    @property
     def persistent(self) -> bool:
-        return self.param_file is not None
+        return self._tuner.persistent
 
     def __len__(self) -> int:
         return len(PARAMS)
@@ -125,7 +111,7 @@ class ParamStore:
 
     def value(self, i: int) -> float:
         p = PARAMS[i]
-        v = _cfg_get(self.cfg, self.key_of(i))
+        v = get_key(self.cfg, self.key_of(i))
         return float(v if p.index is None else v[p.index])
 
     def set(self, i: int, raw: float) -> tuple[bool, str, dict[str, Any]]:
@@ -138,36 +124,10 @@ class ParamStore:
             v = int(v)
         new = v
         if p.index is not None:
-            pair = list(_cfg_get(self.cfg, key))
+            pair = list(get_key(self.cfg, key))
             pair[p.index] = v
             new = tuple(pair)
-        text = set_keys(self.text, {key: new})
-        ok, reason, cfg = self._check_and_save(text)
+        ok, reason, cfg = self._tuner.set({key: new})
         if not ok:
             return False, f"{p.pid} {reason}", {}
-        self.cfg, self.text = cfg, text
-        return True, "", {key: _cfg_get(cfg, key)}
-
-    def _check_and_save(self, text: str) -> tuple[bool, str, Config]:
-        where = self.param_file.parent if self.param_file else Path(tempfile.gettempdir())
-        tmp = ""
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=".gcs-params.", suffix=".toml", dir=where)
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            try:
-                cfg = load_config(self.base, tmp)
-            except ConfigError as exc:
-                return False, str(exc).replace(tmp + ": ", ""), self.cfg
-            if self.param_file is not None:
-                os.replace(tmp, self.param_file)   # the validated file itself becomes the param file
-                cfg = dataclasses.replace(cfg, sources=tuple(
-                    str(self.param_file) if s == tmp else s for s in cfg.sources))
-            return True, "", cfg
-        except OSError as exc:
-            return False, f"not saved to {str(self.param_file or where)!r}: {exc.strerror}", self.cfg
-        finally:
-            if tmp and os.path.exists(tmp):
-                os.unlink(tmp)
+        return True, "", {key: get_key(cfg, key)}

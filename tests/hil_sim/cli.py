@@ -52,6 +52,9 @@ def _run_parser() -> argparse.ArgumentParser:
                         "then ends only on completion, leaving the course, the time limit or Ctrl-C")
     p.add_argument("--report", default=None, help="report JSON path")
     p.add_argument("--plot", default=None, help="plot PNG path")
+    p.add_argument("--console", nargs="?", type=int, const=8080, default=None, metavar="PORT",
+                   help="serve the browser console on 127.0.0.1:PORT (default 8080) and drive from "
+                        "it: realtime clock, disarmed until armed from the page (docs/console.md)")
     p.add_argument("--vehicle", choices=("auto", "process", "inproc", "direct"), default="auto",
                    help="where the vehicle computer runs (see docs/hil.md); default auto")
     p.add_argument("--config", default=None, help="vehicle config file laid over firmware/config.toml")
@@ -159,9 +162,11 @@ def pick_vehicle(vehicle: str, controller: str) -> str:
 
 def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = "auto", mcu: str = "host",
              clock: str = "lockstep", link: str = "uart", gcs: str | None = None, seed: int = 1,
-             progress=None, workdir: Path | None = None, wait_arm: bool = False) -> tuple[dict, object]:
-    """One run by whichever path `vehicle` names; returns (report, world)."""
-    if wait_arm and not gcs:
+             progress=None, workdir: Path | None = None, wait_arm: bool = False,
+             vehicle_tables: dict | None = None) -> tuple[dict, object]:
+    """One run by whichever path `vehicle` names; returns (report, world). `vehicle_tables`: more
+    overlay tables for the vehicle program (process mode), e.g. the console's."""
+    if wait_arm and not (gcs or vehicle_tables):
         raise UsageError("--wait-arm: needs --gcs URL (a ground station must arm the vehicle)")
     if controller not in CONTROLLERS:
         raise UsageError(f"--controller: unknown controller {controller!r} (have {', '.join(CONTROLLERS)})")
@@ -171,6 +176,9 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
     cfg = replace(cfg, "loop", speed_m_s=speed)
     cfg = course_config(cfg, course)
     mode = pick_vehicle("inproc" if mcu == "qemu" and vehicle == "auto" else vehicle, controller)
+    if vehicle_tables and mode != "process":
+        raise UsageError(f"--console: the browser console is part of the vehicle program, which "
+                         f"this run does not start (vehicle {mode}; use --vehicle process, --mcu host)")
     if gcs and mode != "process":
         raise UsageError(f"--gcs: the ground-station link is part of the vehicle program, which this "
                          f"run does not start (vehicle {mode}; use --vehicle process, --mcu host)")
@@ -190,7 +198,7 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
                              "simulator yet (have host, qemu)")
         rep, world = run_hil(course, cfg, controller, faults, mode=mode, gcs=gcs, seed=seed,
                              progress=progress, workdir=workdir, link=link, clock=clock,
-                             wait_arm=wait_arm)
+                             wait_arm=wait_arm, vehicle_tables=vehicle_tables)
     rep["wall_s"] = round(time.monotonic() - t0, 3)
     return rep, world
 
@@ -405,7 +413,8 @@ class LoopProcess:
     virtual time go through the sim bridge, its setpoints through the link proxy to the MCU."""
 
     def __init__(self, cfg, controller: str, port: Path, workdir: Path, world, gcs: str | None,
-                 link: str = "uart", realtime: bool = False, wait_arm: bool = False) -> None:
+                 link: str = "uart", realtime: bool = False, wait_arm: bool = False,
+                 vehicle_tables: dict | None = None) -> None:
         import os
         import subprocess
         from firmware.hal.sim_shm import SimBridge
@@ -424,6 +433,7 @@ class LoopProcess:
                                "speed_m_s": cfg.loop.speed_m_s})
         if gcs:
             tables["gcs"] = {"enabled": True, "url": gcs}
+        tables.update(vehicle_tables or {})
         self.overlay = workdir / "vehicle_overlay.toml"
         write_overlay(self.overlay, tables)
         args = [sys.executable, "-m", "firmware"]
@@ -574,7 +584,8 @@ def link_keys(link: str, port) -> dict:
 
 def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = None, seed: int = 1,
             progress=None, workdir: Path | None = None, link: str = "uart",
-            clock: str = "lockstep", wait_arm: bool = False) -> tuple[dict, object]:
+            clock: str = "lockstep", wait_arm: bool = False,
+            vehicle_tables: dict | None = None) -> tuple[dict, object]:
     """Drive the course with the real MCU host build; `mode` = process | inproc.
 
     lockstep: the world owns time (above). realtime: the MCU runs its own 1 kHz clock, the vehicle
@@ -606,7 +617,8 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
                           delay_us=PROCESSING_US if mode == "process" and not realtime else 0)
         if mode == "process":
             computer = LoopProcess(cfg, controller, proxy.path, workdir, world, gcs, link=link,
-                                   realtime=realtime, wait_arm=wait_arm)
+                                   realtime=realtime, wait_arm=wait_arm,
+                                   vehicle_tables=vehicle_tables)
         else:
             computer = InprocComputer(cfg, controller, proxy.path, world, link=link)
         battery = world.vehicle.plant.battery_mv
@@ -682,11 +694,17 @@ def cmd_run(argv: list[str]) -> int:
     except (UsageError, FaultSpecError) as exc:
         print(f"hil_sim run: {exc}", file=sys.stderr)
         return 2
+    tables, wait_arm = None, args.wait_arm
+    if args.console is not None:         # tests/hil_sim/console.py: a person drives from a browser
+        from tests.hil_sim.console import console_banner, console_tables
+        tables, password = console_tables(cfg, args.console)
+        args.clock, wait_arm = "realtime", True
+        print(console_banner(args.console, password), flush=True)
     prog = Progress(f"{args.controller}", not args.quiet)
     try:
         rep, world = run_once(course, cfg, args.controller, args.speed, faults, vehicle=args.vehicle,
                               mcu=args.mcu, clock=args.clock, link=args.link, gcs=args.gcs, seed=args.seed,
-                              progress=prog, wait_arm=args.wait_arm)
+                              progress=prog, wait_arm=wait_arm, vehicle_tables=tables)
     except UsageError as exc:
         prog.done()
         print(f"hil_sim run: {exc}", file=sys.stderr)

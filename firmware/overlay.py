@@ -123,5 +123,5 @@ def set_keys(text: str, changes: Mapping[str, Any]) -> str:
         for p in parents:
             node = node.setdefault(p, {})
         node[key] = value
-    return "# written by the ground-station link (firmware/gcs); comments could not be kept\n" + _dump(data)
+    return "# written by the live tuning (ground station or console); comments could not be kept\n" + _dump(data)
 
