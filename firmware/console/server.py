@@ -97,11 +97,13 @@ class ConsoleServer:
             self._ready.set()
             return
         self._ready.set()
-        aloop.create_task(self._cpu_meter())
+        meter = aloop.create_task(self._cpu_meter())
         try:
             aloop.run_forever()
         finally:
+            meter.cancel()
             aloop.run_until_complete(self._runner.cleanup())
+            aloop.run_until_complete(asyncio.gather(meter, return_exceptions=True))
             aloop.close()
 
     async def _cpu_meter(self) -> None:
@@ -178,14 +180,14 @@ class ConsoleServer:
             self.limiter.failed(addr)
             return web.Response(status=401, text="console: wrong password")
         self.limiter.succeeded(addr)
-        resp = web.HTTPSeeOther("/")
+        resp = web.Response(status=303, headers={"Location": "/"})
         resp.set_cookie(auth.COOKIE, self.sessions.create(), max_age=int(self.c.session_s),
                         httponly=True, samesite="Strict", path="/")
         return resp
 
     async def logout(self, request: web.Request) -> web.StreamResponse:
         self.sessions.end(request.cookies.get(auth.COOKIE))
-        resp = web.HTTPSeeOther("/login")
+        resp = web.Response(status=303, headers={"Location": "/login"})
         resp.del_cookie(auth.COOKIE, path="/")
         return resp
 
