@@ -245,7 +245,8 @@ class ConsoleServer:
             return {"type": "ack", "ok": False, "why": f"console: unknown message type {kind!r}"}
         ok, why = self.command(str(m.get("cmd")), m)
         self.commands_done += ok
-        return {"type": "ack", "cmd": m.get("cmd"), "ok": ok, "why": why}
+        return {"type": "ack", "cmd": m.get("cmd"), "ok": ok, "why": why,
+                "t": round(time.monotonic_ns() / 1e9, 4)}
 
     def command(self, cmd: str, m: dict) -> tuple[bool, str]:
         c = self._commands

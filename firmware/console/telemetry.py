@@ -12,23 +12,32 @@ def _f(x: float, nd: int = 3) -> float | None:
     return None if x != x else round(float(x), nd)
 
 
+RATE_WINDOW_NS = 1_000_000_000     # the loop rate is ticks over at least this long
+
+
 class TelemetryView:
-    """Turns snapshots into messages; keeps the previous one to give the loop rate."""
+    """Turns snapshots into messages; keeps a tick count a second old to give the loop rate."""
 
     def __init__(self) -> None:
-        self._prev = (0, 0)          # (t_ns, ticks) of the previous message
+        self._prev = (0, 0)          # (t_ns, ticks) at the start of the rate window
+        self._rate: float | None = None
 
     def message(self, s: VehicleSnapshot, now_ns: int) -> dict:
         t0, k0 = self._prev
-        rate = (s.ticks - k0) * 1e9 / (s.t_ns - t0) if t0 and s.t_ns > t0 else None
-        self._prev = (s.t_ns, s.ticks)
+        if not t0:
+            self._prev = (s.t_ns, s.ticks)
+        elif s.t_ns - t0 >= RATE_WINDOW_NS:
+            self._rate = (s.ticks - k0) * 1e9 / (s.t_ns - t0)
+            self._prev = (s.t_ns, s.ticks)
+        rate = self._rate
         state = VS.STATE_NAMES[s.state]
         why = [n for b, n in VS.CAUSE_NAMES.items() if s.causes & b]
         if s.state == VS.LINE_LOST:
             why.append("line lost")
         age = (now_ns - s.telemetry_ns) / 1e6 if s.telemetry_ns else None
         return {
-            "type": "telemetry", "t": round(now_ns / 1e9, 3), "seq": s.seq,
+            "type": "telemetry", "t": round(now_ns / 1e9, 3), "t_snap": round(s.t_ns / 1e9, 4),
+            "seq": s.seq,
             "state": state, "why": why, "armed": bool(s.armed), "mode": MODE_NAMES.get(s.mode, "?"),
             "found": bool(s.found), "angle_deg": _f(s.angle_deg, 1),
             "speed_set": round(s.speed_mm_s / 1000.0, 3),

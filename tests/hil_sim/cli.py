@@ -433,7 +433,8 @@ class LoopProcess:
                                "speed_m_s": cfg.loop.speed_m_s})
         if gcs:
             tables["gcs"] = {"enabled": True, "url": gcs}
-        tables.update(vehicle_tables or {})
+        for name, keys in (vehicle_tables or {}).items():
+            tables.setdefault(name, {}).update(keys)
         self.overlay = workdir / "vehicle_overlay.toml"
         write_overlay(self.overlay, tables)
         args = [sys.executable, "-m", "firmware"]

@@ -10,13 +10,19 @@ from __future__ import annotations
 import secrets
 
 DEFAULT_PORT = 8080
+# The world renders in real time on a PC that also runs a browser (and, in CI, other jobs): a late
+# frame or a stalled simulator process must not fault the vehicle a person is driving, so the
+# timeouts are the lenient end of their ranges (the vehicle's defaults: 100, 250 and 300 ms).
+LENIENT = {"camera": {"frame_timeout_ms": 500}, "drive": {"command_timeout_ms": 1000},
+           "link": {"link_timeout_ms": 1000}}
 
 
 def console_tables(cfg, port: int) -> tuple[dict, str]:
     """The vehicle overlay's [console] table and the password to print."""
     password = cfg.console.password or secrets.token_urlsafe(9)
-    return {"console": {"enabled": True, "bind": "127.0.0.1", "port": port,
-                        "password": password}}, password
+    tables = {name: dict(keys) for name, keys in LENIENT.items()}
+    tables["console"] = {"enabled": True, "bind": "127.0.0.1", "port": port, "password": password}
+    return tables, password
 
 
 def console_banner(port: int, password: str) -> str:

@@ -22,7 +22,7 @@ function connect() {
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
     if (m.type === "telemetry") show(m);
-    else if (m.type === "ack") say(m.ok ? m.cmd + ": ok" : m.why);
+    else if (m.type === "ack") { window.lastAck = m; say(m.ok ? m.cmd + ": ok" : m.why); }
   };
 }
 
@@ -31,6 +31,7 @@ function cmd(name, extra = {}) { send(Object.assign({type: "cmd", cmd: name}, ex
 
 function show(m) {
   last = m;
+  window.lastTelemetry = m;          // for scripts and the browser tests
   $("state").textContent = m.state;
   $("state").className = "badge s-" + m.state.toLowerCase();
   $("why").textContent = m.why.join(", ");
@@ -91,17 +92,18 @@ function connectVideo() {
   };
   video.onclose = () => setTimeout(connectVideo, 1000);
 }
-setInterval(() => {
-  const now = performance.now();
-  $("fps").textContent = (frames - (connectVideo.f0 || 0)) * 1000 / (now - fpsT) > 0 ?
-    ((frames - (connectVideo.f0 || 0)) * 1000 / (now - fpsT)).toFixed(1) + " fps" : "";
-  connectVideo.f0 = frames; fpsT = now;
+let frames0 = 0;
+setInterval(() => {                          // the live view's frame rate as shown
+  const now = performance.now(), fps = (frames - frames0) * 1000 / (now - fpsT);
+  $("fps").textContent = fps.toFixed(1) + " fps";
+  frames0 = frames; fpsT = now;
 }, 2000);
 
 // ---- controls: buttons, joystick, gamepad, keys ----------------------------------------------
 $("stop").onclick = () => cmd("stop");
 $("arm").onclick = () => cmd("arm");
 $("disarm").onclick = () => cmd("disarm");
+$("clear").onclick = () => cmd("clear");
 for (const b of document.querySelectorAll("[data-mode]")) b.onclick = () => cmd("mode", {mode: b.dataset.mode});
 document.addEventListener("keydown", (ev) => {
   if (ev.target.tagName === "INPUT" || ev.target.tagName === "SELECT") return;
@@ -131,7 +133,8 @@ setInterval(() => {                          // 20 Hz while in MANUAL: the loop'
     const sp = -gp.axes[1], st = gp.axes[0];
     if (!s.active && (Math.abs(sp) > 0.08 || Math.abs(st) > 0.08)) s = {speed: sp, steer: st, active: true};
   }
-  if (last && last.mode === "MANUAL" && (s.active || last.speed_set !== 0)) send({type: "stick", speed: s.speed, steer: s.steer});
+  // only a stick in use feeds the loop's manual timeout: an untouched page (or a closed one) lets it stop
+  if (last && last.mode === "MANUAL" && s.active) send({type: "stick", speed: s.speed, steer: s.steer});
 }, 50);
 
 // ---- tuning ----------------------------------------------------------------------------------
