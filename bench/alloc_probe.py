@@ -24,7 +24,7 @@ from firmware.config import ConfigError, load_config
 from firmware.logs import setup_logging
 
 
-def alloc_check(loop, warmup: int, max_ticks: int) -> dict:
+def alloc_check(loop, warmup: int, max_ticks: int, other_threads: tuple[str, ...] = ()) -> dict:
     """Run `warmup` ticks, then the rest of `max_ticks` under tracemalloc; what stayed allocated.
 
     Values the tick keeps (ints and floats in records: timestamps, counters, centroids) are replaced
@@ -34,7 +34,9 @@ def alloc_check(loop, warmup: int, max_ticks: int) -> dict:
     excluded) over the measured ticks;
     `growth_bytes` the change over their second half only, where the values held at either
     snapshot are the same kinds at the same lines: per-tick allocation shows there, phase noise
-    (which value object happens to be alive) mostly cancels. `pool_bytes` is the part that went
+    (which value object happens to be alive) mostly cancels. `other_threads`: file patterns of
+    code that runs in other threads of the process (the console's), left out of the account
+    (tracemalloc traces every thread). `pool_bytes` is the part that went
     into the link decoder's lazily grown Frame pool (bounded by Decoder.POOL, grows when a poll
     meets a bigger burst than ever before, e.g. after a stall).
     """
@@ -47,7 +49,8 @@ def alloc_check(loop, warmup: int, max_ticks: int) -> dict:
     frame_bytes = loop.frame.nbytes
     fnmatch.fnmatch(tracemalloc.__file__, tracemalloc.__file__)   # compile the filter's regex
     tracemalloc.start(4)                                         # before tracing: not ours
-    ignore = [tracemalloc.Filter(False, tracemalloc.__file__)]
+    ignore = [tracemalloc.Filter(False, tracemalloc.__file__)] + [
+        tracemalloc.Filter(False, pattern, all_frames=True) for pattern in other_threads]
     tracemalloc.take_snapshot().filter_traces(ignore)            # warms isinstance caches: not ours
     loop.run(traced_warmup)
     events0 = loop.p.events.head

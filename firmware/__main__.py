@@ -178,7 +178,7 @@ def _gcs(cfg: Config, overlay):
     return GcsLink(cfg, LoopPort(), overlay=overlay)
 
 
-def _console(cfg: Config, loop, overlay):
+def build_console(cfg: Config, loop, overlay):
     """The browser console (docs/console.md): the loop's frame tap, the shared tuning path."""
     from firmware.console import ConsoleServer
     from firmware.taps import FrameTap
@@ -224,7 +224,7 @@ def run(argv: list[str]) -> int:
         from firmware.console import ConsoleError
         from firmware.tuning import TuningError
         try:
-            console = _console(cfg, loop, args.overlay)
+            console = build_console(cfg, loop, args.overlay)
             console.start()
         except (ConsoleError, TuningError) as exc:
             log.error("start: console: %s", exc)

@@ -23,7 +23,7 @@ from firmware.console import auth
 from firmware.console.errors import ConsoleError
 from firmware.console.telemetry import PAGE_MODES, TelemetryView
 from firmware.console.tune import TUNABLE, sample_range, tune_values
-from firmware.console.view import MASK, PICTURE, LiveView
+from firmware.console.view import MASK, PICTURE, LiveView, lower_priority
 from firmware.snapshot import VehicleSnapshot
 
 STATIC = Path(__file__).resolve().parent / "static"
@@ -80,6 +80,7 @@ class ConsoleServer:
             self._thread.join(5.0)
 
     def _serve(self) -> None:
+        lower_priority()
         self._aloop = aloop = asyncio.new_event_loop()
         asyncio.set_event_loop(aloop)
         self._frame_event = asyncio.Event()

@@ -9,6 +9,7 @@ again, never a queue (the known Donkeycar lag bug). It encodes only kinds that a
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 
@@ -20,6 +21,7 @@ from firmware.vision.colors import hsv_ranges
 from firmware.vision.roi import roi_for
 
 PICTURE, MASK = 0, 1
+NICE = 10       # the console's threads yield the CPU to the loop's (Linux: nice is per thread)
 YELLOW, BLUE, RED, MAGENTA, ORANGE, GREEN, WHITE = ((0, 230, 255), (255, 120, 0), (0, 0, 255),
                                                    (255, 0, 255), (0, 140, 255), (0, 200, 0),
                                                    (255, 255, 255))
@@ -46,6 +48,8 @@ class LiveView:
     def want(self, kind: int, delta: int) -> None:
         with self._lock:
             self._wanted[kind] = max(0, self._wanted[kind] + delta)
+            if not self._wanted[kind]:
+                self._latest[kind] = None       # not kept fresh from now on: never send it later
 
     def latest(self, kind: int):
         return self._latest[kind]
@@ -71,6 +75,7 @@ class LiveView:
         return 0
 
     def _run(self) -> None:
+        lower_priority()
         last = -1
         seq = 0
         while not self._stop.is_set():
@@ -96,6 +101,14 @@ class LiveView:
                     self.on_frame()
             self.cpu_ns = time.thread_time_ns()
             self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
+
+
+def lower_priority() -> None:
+    """Make the calling thread nicer (NICE); allowed for any user, ignored where unsupported."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), NICE)
+    except (OSError, AttributeError):
+        pass
 
 
 def track_mask(small: np.ndarray, cfg, profile: str | None = None) -> np.ndarray:
