@@ -388,8 +388,8 @@ def _cross_checks(cfg: Config, origin: dict, default_path: str) -> None:
     if cfg.mission.marker_color not in v.colors:
         fail("mission.marker_color", f"no colour profile named {cfg.mission.marker_color!r}")
     if cfg.console.enabled and not cfg.console.password:
-        fail("console.password", "the console is enabled but no password is set (set one, or "
-                                 "enabled = false)")
+        fail("console.enabled", "true, but no [console] password is set (set one, or "
+                                "enabled = false)")
     d = cfg.drive
     if d.servo_min_us >= d.servo_max_us:
         fail("drive.servo_min_us", f"min {d.servo_min_us} >= max {d.servo_max_us}")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from firmware.config import load_config
 from firmware.console.tune import sample_range, tune_values
@@ -60,3 +61,28 @@ def test_tuning_values_list_every_profile_and_the_mount():
     v = tune_values(load_config())
     assert v["colors"]["yellow"] == {"h": [20, 39], "s": [102, 255], "v": [102, 255]}
     assert v["keys"]["camera.mount_pitch_deg"] == 40.0 and v["keys"]["steering.output_range_deg"] == [-30.0, 30.0]
+
+
+def test_console_runs_need_the_vehicle_program():
+    from tests.hil_sim.cli import UsageError, run_once
+    from tests.hil_sim.console import console_tables
+    from tests.hil_sim.course import load_course
+    from tests.hil_sim.faults import parse_faults
+    cfg = load_config()
+    tables, password = console_tables(cfg, 8123)
+    assert tables["console"] == {"enabled": True, "bind": "127.0.0.1", "port": 8123,
+                                 "password": password} and len(password) >= 12
+    with pytest.raises(UsageError, match="^--console: the browser console is part of the vehicle"):
+        run_once(load_course(None), cfg, "ains", 0.5, parse_faults(""), vehicle="inproc",
+                 wait_arm=True, vehicle_tables=tables)
+
+
+def test_the_console_is_not_enabled_without_a_password(tmp_path):
+    from firmware.config import ConfigError
+    overlay = tmp_path / "o.toml"
+    overlay.write_text("[console]\nenabled = true\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(None, overlay)
+    assert str(e.value) == (f"{overlay}: [console] enabled: true, but no [console] password is "
+                            f"set (set one, or enabled = false)")
+    assert not load_config().console.enabled          # the shipped config: off

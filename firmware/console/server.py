@@ -330,7 +330,8 @@ class ConsoleServer:
         ok, reason, cfg = await aloop.run_in_executor(None, self._apply, changes)
         if not ok:
             return web.json_response({"ok": False, "error": reason}, status=422)
-        return web.json_response({"ok": True, "values": tune_values(cfg)})
+        return web.json_response({"ok": True, "saved": self.tuner.persistent,
+                                  "values": tune_values(cfg)})
 
     def _apply(self, changes: dict):
         ok, reason, cfg = self.tuner.set(changes)

@@ -184,7 +184,11 @@ async function apply(changes) {
   const r = await fetch("/api/tune", {method: "POST", headers: {"Content-Type": "application/json"},
                                       body: JSON.stringify({changes})});
   const out = await r.json();
-  if (out.ok) { tune = out.values; say("applied: " + Object.keys(changes).join(", "), "tune-msg"); drawHsv(); drawKeys(); }
+  if (out.ok) {
+    tune = out.values;
+    say("applied: " + Object.keys(changes).join(", ") + (out.saved ? "" : " (live only: no overlay file to save to)"), "tune-msg");
+    drawHsv(); drawKeys();
+  }
   else say(out.error, "tune-msg");
 }
 
