@@ -154,13 +154,14 @@ def test_stop_brings_it_to_rest_within_half_a_second(page):
     """Timed on the vehicle program's clock: the console took the STOP (its ack's time) → the
     first snapshot whose measured wheel speed is zero (the page polls faster than telemetry)."""
     page.evaluate("window.lastAck = null")
+    page.focus("#arm")                                        # space must not press a focused ARM
     page.keyboard.press("Space")                              # space = STOP
     page.wait_for_function("window.lastAck && window.lastAck.cmd === 'stop'")
     t_stop = page.evaluate("window.lastAck.t")
     m = telemetry(page, f"m.t_snap > {t_stop} && Math.abs(m.speed) < 0.01", "at rest after STOP")
     took = m["t_snap"] - t_stop
     m = telemetry(page, "m.state === 'READY'", "disarmed after STOP")
-    assert not m["armed"]
+    assert not m["armed"] and page.evaluate("window.lastAck.cmd") == "stop"   # and not re-armed
     assert took <= 0.5, f"at rest {took:.3f} s after STOP"
 
 
@@ -218,7 +219,7 @@ def test_closing_the_page_in_manual_stops_by_the_timeout(sim, browser, page):
     driver.close()                                            # the stick is still held
     m = telemetry(page, "Math.abs(m.speed) < 0.01 && m.speed_set === 0", "stopped by the timeout")
     assert m["state"] == "MANUAL" and m["armed"]              # no disarm: the manual timeout did it
-    page.keyboard.press("Space")
+    page.click("#stop")
     telemetry(page, "m.state === 'READY'", "disarmed")
     stats = json.loads(page.evaluate("fetch('/api/stats').then(r => r.text())"))
     assert stats["latency_samples"] > 0

@@ -105,10 +105,15 @@ $("arm").onclick = () => cmd("arm");
 $("disarm").onclick = () => cmd("disarm");
 $("clear").onclick = () => cmd("clear");
 for (const b of document.querySelectorAll("[data-mode]")) b.onclick = () => cmd("mode", {mode: b.dataset.mode});
+// space = STOP anywhere but in a text field; also kept from "clicking" a focused button (ARM!)
+const typing = (ev) => ev.target.tagName === "TEXTAREA" ||
+  (ev.target.tagName === "INPUT" && !["range", "checkbox", "button"].includes(ev.target.type));
 document.addEventListener("keydown", (ev) => {
-  if (ev.target.tagName === "INPUT" || ev.target.tagName === "SELECT") return;
-  if (ev.code === "Space") { ev.preventDefault(); cmd("stop"); }
+  if (ev.code !== "Space" || typing(ev)) return;
+  ev.preventDefault();
+  if (!ev.repeat) cmd("stop");
 });
+document.addEventListener("keyup", (ev) => { if (ev.code === "Space" && !typing(ev)) ev.preventDefault(); });
 
 const joy = $("joystick"), knob = $("knob");
 function setStick(ev) {
