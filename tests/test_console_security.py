@@ -229,3 +229,15 @@ def test_tuning_is_validated_saved_and_shared_with_the_gcs(console):
     assert again.loop.speed_m_s == 0.7 and again.vision.colors["yellow"].h == (22, 36)
     ok, why, cfg = server.tuner.set({"drive.decel_m_s2": 4.0})
     assert ok and cfg.loop.speed_m_s == 0.7             # the console saw the GCS's change
+
+
+def test_a_taken_port_is_one_line(console):
+    from firmware.console import ConsoleError
+    server = console[0]
+    cfg = replace(server.cfg, "console", port=server.port)
+    other = ConsoleServer(cfg, SnapshotBuffer(cfg.vision.bands), Recorder(),
+                          FrameTap(2, cfg.camera.height, cfg.camera.width), server.tuner)
+    with pytest.raises(ConsoleError) as e:
+        other.start()
+    assert str(e.value).startswith(f"[console] cannot listen on 127.0.0.1:{server.port}: ")
+    assert "\n" not in str(e.value)
