@@ -5,7 +5,8 @@ Both the ground-station link (firmware/gcs/params.py, PARAM_SET) and the browser
 is written to a temp file and loaded with `firmware.config.load_config`; what the loader refuses is
 refused with its one-line message, what it accepts is renamed over the overlay (atomic) and the
 caller hands the new Config to `commands.retune`. So a value that is live is one the next boot
-accepts, and two writers cannot undo each other: each change re-reads the file under one lock.
+accepts, and two writers cannot undo each other: each change re-reads the file under one lock,
+and every Tuner of one overlay reports the newest accepted configuration (`Tuner.cfg`).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from firmware.config import Config, ConfigError, load_config
 from firmware.overlay import set_keys
 
 _LOCK = threading.Lock()        # one writer of the overlay at a time (GCS thread, console thread)
+_NEWEST: dict = {}              # overlay path -> the newest Config accepted into it, by any Tuner
 
 
 class TuningError(Exception):
@@ -39,10 +41,11 @@ class Tuner:
     vehicle was started with (load_config(path, overlay)), or live-only when there is none."""
 
     def __init__(self, cfg: Config, param_file: str | Path | None) -> None:
-        self.cfg = cfg
+        self._cfg = cfg
         if not param_file and len(cfg.sources) == 3:
             param_file = cfg.sources[2]      # load_config(path, overlay): the last one is the overlay
         self.param_file = Path(param_file) if param_file else None
+        self._key = str(self.param_file.resolve()) if self.param_file else id(self)
         extras = [s for s in cfg.sources[1:]
                   if self.param_file is None or Path(s).resolve() != self.param_file.resolve()]
         if len(extras) > 1:
@@ -51,6 +54,12 @@ class Tuner:
                               f"overlay (or empty)")
         self.base = extras[0] if extras else None
         self.text = self._read()
+
+    @property
+    def cfg(self) -> Config:
+        """The live configuration: the newest any Tuner of this overlay accepted (the GCS's or
+        the console's), so each reports what the other changed."""
+        return _NEWEST.get(self._key, self._cfg)
 
     @property
     def persistent(self) -> bool:
@@ -74,7 +83,8 @@ class Tuner:
             text = set_keys(base_text, changes)
             ok, reason, cfg = self._check_and_save(text)
             if ok:
-                self.cfg, self.text = cfg, text
+                self._cfg, self.text = cfg, text
+                _NEWEST[self._key] = cfg
             return ok, reason, cfg
 
     def _check_and_save(self, text: str) -> tuple[bool, str, Config]:

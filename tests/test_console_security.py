@@ -201,6 +201,7 @@ def test_sessions_and_limiter_rules():
 def test_tuning_is_validated_saved_and_shared_with_the_gcs(console):
     server, clock, cmds, overlay = console
     base, origin = server.url, server.url.rstrip("/")
+    store = ParamStore(load_config(None, overlay), overlay)     # the GCS's, made before the change
 
     async def go():
         async with _session() as http:
@@ -221,14 +222,15 @@ def test_tuning_is_validated_saved_and_shared_with_the_gcs(console):
     assert other == 400                              # not a key the page may change
     (retune,) = [c for c in cmds.calls if c[0] == "retune"]
     assert retune[1].vision.colors["yellow"].h == (22, 36)
+    assert store.value(store.index_of("VIS_H_MAX")) == 36.0       # the GCS reports the console's change
     # the GCS's store writes the same overlay: neither change undoes the other
-    store = ParamStore(load_config(None, overlay), overlay)
     ok, why, _ = store.set(store.index_of("LOOP_SPEED"), 0.7)
     assert ok, why
     again = load_config(None, overlay)
     assert again.loop.speed_m_s == 0.7 and again.vision.colors["yellow"].h == (22, 36)
+    assert server.tuner.cfg.loop.speed_m_s == 0.7                # and the console the GCS's
     ok, why, cfg = server.tuner.set({"drive.decel_m_s2": 4.0})
-    assert ok and cfg.loop.speed_m_s == 0.7             # the console saw the GCS's change
+    assert ok and cfg.loop.speed_m_s == 0.7
 
 
 def test_a_taken_port_is_one_line(console):
