@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import sys
 import threading
 import time
 from collections import deque
@@ -28,6 +29,9 @@ from firmware.snapshot import VehicleSnapshot
 
 STATIC = Path(__file__).resolve().parent / "static"
 LATENCY_KEEP = 2000
+# The loop's thread, woken by its timer, waits for the GIL until the interpreter's switch interval
+# makes a running console thread let go: 5 ms by default, a tick's jitter. 1 ms bounds that wait.
+SWITCH_INTERVAL_S = 0.001
 
 
 class ConsoleServer:
@@ -64,6 +68,7 @@ class ConsoleServer:
         return f"http://{host}:{self.port}/"
 
     def start(self) -> None:
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._serve, name="console", daemon=True)
         self._thread.start()
         self._ready.wait(10.0)
@@ -89,9 +94,8 @@ class ConsoleServer:
             aloop.run_until_complete(self._runner.setup())
             site = web.TCPSite(self._runner, self.c.bind, self.c.port)
             aloop.run_until_complete(site.start())
-            sock = site._server.sockets[0] if site._server and site._server.sockets else None
-            if sock is not None:
-                self.port = sock.getsockname()[1]           # port 0 in tests: the one we got
+            if self._runner.addresses:
+                self.port = self._runner.addresses[0][1]    # port 0 in tests: the one we got
         except OSError as exc:
             self._error = (f"[console] cannot listen on {self.c.bind}:{self.c.port}: "
                            f"{exc.strerror or exc}")
