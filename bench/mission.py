@@ -27,7 +27,7 @@ from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 from tests.hil_sim.mcu_runner import build
 from tests.synth_frames import TAPE_REGION, tape_frame, tape_hsv, write_frames
-from tools.hsv_stats import in_range
+from firmware.vision.hsv_stats import in_range
 
 ROOT = Path(__file__).resolve().parent.parent
 MISSION = ROOT / "tests/hil_sim/missions/delivery.toml"

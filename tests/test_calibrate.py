@@ -10,7 +10,7 @@ import pytest
 
 from firmware.config import load_config
 from tests.synth_frames import TAPE_REGION, tape_frame, tape_hsv, write_frames
-from tools.hsv_stats import circular_hue, fit_range, in_range
+from firmware.vision.hsv_stats import circular_hue, fit_range, in_range
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -27,7 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from tools.hsv_stats import HsvRange, circular_hue, fit_range, in_range  # noqa: E402
+from firmware.vision.hsv_stats import (HsvRange, SampleError, check_coloured,  # noqa: E402
+                                        circular_hue, fit_range, in_range)
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm"}
 MAX_FRAMES = 500
@@ -41,7 +42,7 @@ PICK_TILES = 8            # frames shown in NAME_pick.png
 
 
 class CalibrationError(Exception):
-    """A user-facing problem: the message is printed as one line."""
+    """A user-facing problem: the message is printed as one line (SampleError is one too)."""
 
 
 def read_frames(source: Path) -> tuple[list[np.ndarray], list[str]]:
@@ -136,15 +137,6 @@ def collect(frames: list[np.ndarray], mode: str, region=None, mask_path: Path | 
         raise CalibrationError("the region holds no pixels" if mode != "auto"
                                else "--auto found no saturated blob in the frames")
     return inside, rest, masks
-
-
-def check_coloured(sample: np.ndarray) -> None:
-    """A sample of grey floor pixels gives a meaningless hue: refuse it clearly."""
-    coloured = (sample[:, 1] >= 60) & (sample[:, 2] >= 40)
-    if coloured.mean() < 0.5:
-        raise CalibrationError(
-            f"the region holds no coloured pixels ({100 * coloured.mean():.0f}% have saturation "
-            ">= 60): put it on the tape, or use --auto")
 
 
 def hue_peaks(hue: np.ndarray) -> list[tuple[int, float]]:
@@ -432,7 +424,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"the fitted range accepts only {100 * accepted:.0f}% of the sample (the sample "
                     f"is not one colour?): not written to {args.write}")
             write_overlay(args.write, args.name, profile)
-    except CalibrationError as exc:
+    except (CalibrationError, SampleError) as exc:
         print(f"calibrate: {exc}", file=sys.stderr)
         return 2
     wrap = " (hue wraps round 0)" if profile["h"][0] > profile["h"][1] else ""

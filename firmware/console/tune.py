@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import re
 
+import cv2
 import numpy as np
 
 from firmware.tuning import get_key
@@ -43,10 +44,10 @@ def tune_values(cfg) -> dict:
 
 
 def sample_range(view, cfg, box: tuple[float, float, float, float]) -> dict:
-    """A box (fractions of the view) on the newest frame → tools/calibrate.py's statistics →
-    a proposed range for the tracked profile (not applied: the page applies it)."""
-    from tools.calibrate import CalibrationError, check_coloured, collect
-    from tools.hsv_stats import fit_range, in_range
+    """A box (fractions of the view) on the newest frame → the calibration statistics
+    (firmware/vision/hsv_stats.py, as tools/calibrate.py uses them) → a proposed range for the
+    tracked profile (not applied: the page applies it)."""
+    from firmware.vision.hsv_stats import SampleError, check_coloured, fit_range, in_range
     frame = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8)
     if not view.newest_frame(frame):
         return {"ok": False, "error": "console: no camera frame yet"}
@@ -57,11 +58,14 @@ def sample_range(view, cfg, box: tuple[float, float, float, float]) -> dict:
     w, h = min(w, W - x), min(h, H - y)
     if w < 2 or h < 2:
         return {"ok": False, "error": "console: drag a box of at least a few pixels over the tape"}
+    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+    inside = np.zeros((H, W), bool)
+    inside[y:y + h, x:x + w] = True
+    sample, rest = hsv[inside], hsv[~inside][::8]
     try:
-        sample, rest = collect([frame], "region", region=(x, y, w, h))
         check_coloured(sample)
         rng = fit_range(sample, SAMPLE_K, SAMPLE_V_MARGIN)
-    except (CalibrationError, ValueError) as exc:
+    except (SampleError, ValueError) as exc:
         return {"ok": False, "error": f"sample: {exc}"}
     prof = rng.as_profile()
     accept = float(in_range(sample, prof).mean())
@@ -69,4 +73,3 @@ def sample_range(view, cfg, box: tuple[float, float, float, float]) -> dict:
     return {"ok": True, "profile": cfg.vision.track, "range": prof, "pixels": int(rng.pixels),
             "accepts_sample": round(accept, 3), "rejects_rest": round(reject, 3),
             "region": [x, y, w, h]}
-

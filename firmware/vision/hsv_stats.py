@@ -1,5 +1,8 @@
 """HSV statistics of sample path pixels → a colour range (the paper's Figs. 4 and 5).
 
+Used by tools/calibrate.py (ranges from sample frames) and the browser console's "sample the tape"
+tool (firmware/console/tune.py), so both compute a range the same way.
+
 Hue is an angle (OpenCV: 0–179 for 0–360°), so its mean and spread are circular statistics: a red
 sample straddling 0 has a mean near 0, not near 90, and its range wraps (h[0] > h[1]).
 """
@@ -79,3 +82,16 @@ def in_range(hsv_pixels: np.ndarray, rng: dict[str, list[int]]) -> np.ndarray:
     h0, h1 = rng["h"]
     hue_ok = (h >= h0) & (h <= h1) if h0 <= h1 else (h >= h0) | (h <= h1)
     return hue_ok & (s >= rng["s"][0]) & (s <= rng["s"][1]) & (v >= rng["v"][0]) & (v <= rng["v"][1])
+
+
+class SampleError(ValueError):
+    """A sample that cannot give a colour range; the message is one line for the user."""
+
+
+def check_coloured(sample: np.ndarray) -> None:
+    """A sample of grey floor pixels gives a meaningless hue: refuse it clearly (SampleError)."""
+    coloured = (sample[:, 1] >= 60) & (sample[:, 2] >= 40)
+    if coloured.mean() < 0.5:
+        raise SampleError(
+            f"the region holds no coloured pixels ({100 * coloured.mean():.0f}% have saturation "
+            ">= 60): put it on the tape, or use --auto")
