@@ -127,8 +127,8 @@ def test_the_vehicle_program_imports_no_simulator_backend_unless_configured():
     import sys
     code = ("import sys, firmware.__main__, firmware.loop, firmware.mcu_session, firmware.hal.clock, "
             "firmware.hal.camera, firmware.hal.camera_v4l2, firmware.hal.serial_link, "
-            "firmware.gcs.loop_port\n"
-            "bad = [m for m in sys.modules if m.startswith(('tests', 'bench')) "
+            "firmware.gcs.loop_port, firmware.console.tune, firmware.console.server\n"
+            "bad = [m for m in sys.modules if m.startswith(('tests', 'bench', 'tools')) "
             "or m in ('firmware.hal.sim_shm', 'firmware.hal.sim_pacer', 'firmware.hal.camera_sim')]\n"
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
@@ -158,3 +158,12 @@ def test_taps_hand_over_every_item_and_say_when_one_was_overwritten():
     out = VehicleSnapshot(2)
     assert not snaps.read(1, out)
     assert snaps.read(3, out) and out.seq == 4 and out.t_ns == 40 and out.state == 4
+
+
+def test_no_module_of_the_vehicle_program_imports_tests_bench_or_tools():
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1] / "firmware"
+    bad = re.compile(r"^\s*(from|import)\s+(tests|bench|tools)(\.|\s|$)", re.M)
+    found = [str(p) for p in root.rglob("*.py") if bad.search(p.read_text())]
+    assert found == []
