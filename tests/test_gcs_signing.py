@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import hashlib
+import time
 
 import pytest
 
 from firmware.gcs import GcsLink
-from tests.test_gcs_support import Gcs, VehicleDouble, gcs_config, mav, wait_until
+from firmware.gcs.signing import signing_now
+from tests.test_gcs_support import FakeClock, Gcs, VehicleDouble, gcs_config, mav, poll_until, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -113,3 +115,65 @@ def test_unsigned_telemetry_peers_get_nothing(signed):
     assert wait_until(lambda: link.stats()["unsigned_refused"] >= 3)
     # the link sends a HEARTBEAT every second: none in 1.5 s reaches the unsigned peer
     assert gcs.recv("HEARTBEAT", timeout=1.5) is None
+
+
+class FakeWall:
+    """Wall-clock seconds that move only when the test says (`GcsLink(wall_clock=...)`)."""
+
+    def __init__(self) -> None:
+        self.t = time.time()
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _stamp(msg) -> int:
+    """The signature timestamp of a received signed message (10 µs units since 2015)."""
+    buf = msg.get_msgbuf()
+    assert buf[2] & 0x01, "unsigned"
+    return int.from_bytes(buf[-12:-6], "little")
+
+
+def test_signing_clock_keeps_to_the_wall_clock_through_a_silent_minute(tmp_path):
+    """After 90 s with no ground station, a new stream 65, 75 or 90 s behind the wall clock is a
+    replay, one 30 s behind is accepted, and our own frames are stamped no earlier than the wall
+    clock (pymavlink's clock would have stood still at its start value)."""
+    keyfile = tmp_path / "gcs.key"
+    keyfile.write_text(KEY.hex() + "\n")
+    cfg, overlay = gcs_config(tmp_path, key_file=str(keyfile))
+    clock, wall = FakeClock(), FakeWall()
+    vehicle = VehicleDouble(clock=clock)
+    link = GcsLink(cfg, vehicle, overlay=overlay, clock=clock, wall_clock=wall).open()
+    gcs = Gcs(link, key=KEY)
+    try:
+        gcs.heartbeat()                    # a signed frame: from now on this peer gets telemetry
+        assert poll_until(link, lambda: link.stats()["rx_messages"] >= 1)
+        gcs.pending()
+        clock.advance(90.0)
+        wall.t += 90.0                     # 90 s of silence: nothing sent, nothing received
+        now = signing_now(wall)
+        link.poll(0)                       # the heartbeat due now is signed at the wall clock
+        beats = [m for m in gcs.pending() if m.get_type() == "HEARTBEAT"]
+        assert beats and _stamp(beats[-1]) >= now
+        for link_id, behind_s in ((65, 65), (75, 75), (90, 90)):
+            replays = link.stats()["replay_refused"]
+            gcs.m.mav.signing.link_id = link_id             # a new stream …
+            gcs.m.mav.signing.timestamp = now - behind_s * 100_000     # … started behind_s ago
+            gcs.command(*ARM)
+            assert poll_until(link, lambda: link.stats()["replay_refused"] == replays + 1), behind_s
+        assert vehicle.count("arm") == 0 and not vehicle.armed
+        gcs.m.mav.signing.link_id = 30
+        gcs.m.mav.signing.timestamp = now - 30 * 100_000
+        gcs.command(*ARM)
+        assert poll_until(link, lambda: vehicle.count("arm") == 1)
+        assert link.stats()["replay_refused"] == 3
+        gcs.pending()
+        clock.advance(1.0)
+        wall.t += 5.0
+        link.poll(0)                        # a later frame is stamped later, at the wall clock again
+        later = [m for m in gcs.pending() if m.get_msgbuf()[2] & 0x01]
+        assert later and _stamp(later[-1]) >= signing_now(wall)
+    finally:
+        gcs.close()
+        link.stop()
+    assert link.stats()["internal_errors"] == 0

@@ -43,13 +43,16 @@ class GcsLink:
     """Start with `start()` (or `with GcsLink(...)`); `stop()` is safe to call twice.
 
     `clock` returns monotonic nanoseconds; it drives every timeout and rate of the link (only
-    MAVLink signing and pymavlink's UDP client ageing use wall-clock time, as they must).
+    MAVLink signing and pymavlink's UDP client ageing use wall-clock time, as they must);
+    `wall_clock` (seconds, `time.time`) is the one signing keeps to.
     """
 
     def __init__(self, cfg: Config, port: VehiclePort, overlay: str | Path | None = None,
-                 clock: Callable[[], int] = time.monotonic_ns) -> None:
+                 clock: Callable[[], int] = time.monotonic_ns,
+                 wall_clock: Callable[[], float] = time.time) -> None:
         self.cfg = cfg
         self._clock = clock
+        self._wall_clock = wall_clock
         self.g = cfg.gcs
         self.port = port
         check_url(self.g.url)
@@ -95,7 +98,7 @@ class GcsLink:
         if self._conn is None:
             self._conn = open_endpoint(self.g.url, self.g.baud, self.sysid, self.compid)
             if self.key is not None:
-                self._guard = SignatureGuard(self._conn, self.key)
+                self._guard = SignatureGuard(self._conn, self.key, wall_clock=self._wall_clock)
             self._reset_state(self._clock())
         return self
 

@@ -121,6 +121,39 @@ def replace_signature_check(conn: Any, check: Callable[[bytearray, int, int], bo
     conn.mav.check_signature = check
 
 
+def keep_signing_clock(conn: Any, floor: Callable[[], int]) -> None:
+    """Make `conn`'s signing timestamp read never below `floor()` (10 µs units since 2015).
+
+    pymavlink sets `MAVLinkSigning.timestamp` once (`setup_signing`'s `initial_timestamp`) and then
+    only adds one per frame signed or raises it to a newer accepted incoming one: on a vehicle that
+    no ground station talks to it stands still, so its "new stream at most 60 s behind us" check
+    never closes the replay window. Both the signer (`sign_packet`) and our signature check read
+    the attribute, so a property on the signing state keeps both on the wall clock.
+    """
+    old = conn.mav.signing
+    if isinstance(old, _FlooredSigning):
+        old._floor = floor
+        return
+    new = _FlooredSigning.__new__(_FlooredSigning)
+    state = dict(vars(old))
+    new._stamp = state.pop("timestamp", 0)
+    new.__dict__.update(state)
+    new._floor = floor
+    conn.mav.signing = new
+
+
+class _FlooredSigning(mavlink.MAVLinkSigning):
+    """pymavlink's signing state whose `timestamp` is at least the floor clock's (keep_signing_clock)."""
+
+    @property
+    def timestamp(self) -> int:
+        return max(self._stamp, self._floor())
+
+    @timestamp.setter
+    def timestamp(self, value: int) -> None:
+        self._stamp = value
+
+
 def local_address(conn: Any) -> tuple[str, int] | None:
     """The bound address of a UDP or TCP connection (`tcpin`: its listening socket), else None."""
     sock = getattr(conn, "listen", None) or getattr(conn, "port", None)

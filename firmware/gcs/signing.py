@@ -5,28 +5,38 @@ so one forged frame with a far-future timestamp would lock the real ground stati
 timestamps then look like replays), and every forged stream id grows the table. This replacement
 checks the signature first and remembers a timestamp only for a correctly signed frame; it also tells
 bad signatures from replays, which pymavlink folds into one `badsig_count`.
+
+pymavlink's signing clock also stands still between frames (it grows by one per frame sent); ours
+is kept on the wall clock, never behind it, for signing and for the new-stream check, so a new
+stream more than 60 s behind the wall clock is refused however long the link was silent.
 """
 from __future__ import annotations
 
 import hashlib
 import time
+from typing import Callable
 
-from .pymav import replace_signature_check
+from .pymav import keep_signing_clock, replace_signature_check
 
 SIGNING_EPOCH = 1420070400          # 2015-01-01T00:00:00Z
 NEW_STREAM_SLACK = 60 * 100_000     # a new stream may start up to 60 s (in 10 µs units) behind us
 RADIO_STATUS = 109                  # the one message accepted unsigned: radios cannot sign it
 
 
-def signing_now() -> int:
+def signing_now(wall_clock: Callable[[], float] = time.time) -> int:
     """Signing timestamp (10 µs units since 2015): wall-clock time by the MAVLink spec, on purpose."""
-    return int((max(time.time(), SIGNING_EPOCH) - SIGNING_EPOCH) * 100_000)
+    return int((max(wall_clock(), SIGNING_EPOCH) - SIGNING_EPOCH) * 100_000)
 
 
 class SignatureGuard:
-    """Installed on one connection: outgoing frames signed, incoming ones checked and counted."""
+    """Installed on one connection: outgoing frames signed, incoming ones checked and counted.
 
-    def __init__(self, conn, key: bytes, link_id: int = 0) -> None:
+    `wall_clock` (seconds since 1970, `time.time` by default) is what the signing clock never falls
+    behind; tests pass a fake one to skip a silent minute.
+    """
+
+    def __init__(self, conn, key: bytes, link_id: int = 0,
+                 wall_clock: Callable[[], float] = time.time) -> None:
         self.key = key
         self.good = 0
         self.unsigned = 0      # unsigned frames refused
@@ -35,7 +45,8 @@ class SignatureGuard:
         self._failed = False
         self._mav = conn.mav
         conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=self._allow_unsigned,
-                           initial_timestamp=signing_now(), link_id=link_id)
+                           initial_timestamp=signing_now(wall_clock), link_id=link_id)
+        keep_signing_clock(conn, lambda: signing_now(wall_clock))
         replace_signature_check(conn, self._check)
 
     def _check(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
