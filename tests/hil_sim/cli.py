@@ -407,12 +407,24 @@ class LoopProcess:
     def __init__(self, cfg, controller: str, port: Path, workdir: Path, world, gcs: str | None,
                  link: str = "uart", realtime: bool = False, wait_arm: bool = False) -> None:
         import os
-        import subprocess
         from firmware.hal.sim_shm import SimBridge
         self.world = world
         shm_dir = Path("/dev/shm") if Path("/dev/shm").is_dir() else workdir
         self.shm_path = shm_dir / f"ains-sim-{os.getpid()}-{id(self) & 0xffff:x}"
         self.bridge = SimBridge.create(self.shm_path, cfg.camera.width, cfg.camera.height)
+        try:
+            self._start(cfg, controller, port, workdir, gcs, link, realtime, wait_arm)
+        except BaseException:        # a failed start, or a signal while it waits: the block goes too
+            self.bridge.close()
+            if getattr(self, "proc", None) is not None and self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            raise
+
+    def _start(self, cfg, controller, port, workdir, gcs, link, realtime, wait_arm) -> None:
+        """Write the overlay, start the vehicle program and wait until it attached to the bridge."""
+        import subprocess
+        world = self.world
         tables = {
             "camera": {"backend": "sim", "device": str(self.shm_path)},
             # realtime: the loop's own monotonic clock, a tick per arriving frame (as on the vehicle)
