@@ -72,6 +72,8 @@ class McuSession:
         ok = connected and not link.link_lost(now)
         if self.link_ok and connected and not ok:
             self.events.push(E.EV_LINK_STALE, (now - link.telemetry_ns) // 1_000_000, now)
+            self.booted = False                 # a UART stays open while the MCU restarts: an MCU
+            self.version_ok = True              # silent this long is booted again when it speaks
         self.link_ok = ok
         blocked = False
         if connected and not self.booted and self.version_ok and in_boot \

@@ -7,6 +7,7 @@
     (leaving the armed states for READY or FAULT turns MANUAL mode into HOLD)
     any armed state ──disarm request / MCU disarmed──▶ READY
     any state but BOOT ──camera lost / link lost / MCU fault / version mismatch──▶ FAULT (zero, DISARM)
+    BOOT ──camera lost / version mismatch / booted with an MCU fault latched──▶ FAULT
     FAULT ──causes gone──▶ READY (link loss: ──▶ BOOT, the MCU may have rebooted)
 
 Pure logic, no I/O: `step(StepInput)` takes this tick's facts and returns an action bitmask (ACT_*) the loop
@@ -156,8 +157,11 @@ class VehicleStateMachine:
     # ---- the transitions: one handler per state (the table _HANDLERS below) ------------------
 
     def _in_boot(self, inp: "StepInput") -> int:
-        if self.causes & (CAUSE_CAMERA | CAUSE_VERSION):
+        # an MCU booted with a latched fault (its watchdog tripped when the previous program was
+        # killed) is a FAULT like any other, ended by a clear: waiting in BOOT would never end
+        if self.causes & (CAUSE_CAMERA | CAUSE_VERSION) or (inp.booted and self.causes & CAUSE_MCU):
             self._go(FAULT, WHY_FAULT, inp.now)
+            self.next_auto_ns = inp.now + _RETRY_NS
             return ACT_DISARM
         if inp.booted and self.causes == 0:
             self._go(READY, WHY_BOOTED, inp.now)

@@ -186,6 +186,24 @@ def test_auto_arm_clears_mcu_faults_but_never_an_estop():
     assert sm.state == VS.FAULT
 
 
+@pytest.mark.parametrize("auto_arm", [False, True])
+def test_boot_with_an_mcu_fault_latched_faults_and_a_clear_ends_it(auto_arm):
+    """Regression (tests/test_loop_crash.py): after SIGKILL of the program the MCU's watchdog latched
+    COMMAND_TIMEOUT; the restarted program stayed in BOOT for good instead of FAULT -> clear -> READY."""
+    sm, seen = machine(auto_arm=auto_arm)
+    w = World(sm)
+    w.mcu_state, w.mcu_faults = P.STATE_FAULT, P.FAULT_COMMAND_TIMEOUT
+    acts = w.tick()
+    assert sm.state == VS.FAULT and sm.causes == VS.CAUSE_MCU and not acts & VS.ACT_ARM
+    if not auto_arm:
+        assert not w.tick(300) & VS.ACT_CLEAR          # an operator's clear, as for any MCU fault
+        sm.request_clear()
+    assert any(w.tick() & VS.ACT_CLEAR for _ in range(300))
+    w.mcu_state, w.mcu_faults = P.STATE_DISARMED, 0
+    w.tick()
+    assert seen[:2] == [("BOOT", "FAULT", "fault"), ("FAULT", "READY", "faults cleared")]
+
+
 def test_version_mismatch_in_boot_faults_and_never_arms():
     sm, seen = machine(auto_arm=True)
     w = World(sm)
