@@ -4,7 +4,7 @@ VENV     := .venv
 PY       := $(VENV)/bin/python
 STAMP    := $(VENV)/.installed
 
-.PHONY: all setup deps mcu test bench sim clean
+.PHONY: all setup deps mcu test bench sim fuzz clean
 
 all: test
 
@@ -32,6 +32,17 @@ bench: setup
 sim: $(STAMP)
 	$(MAKE) -C mcu host
 	$(PY) -m tests.hil_sim run --report build/sim/report.json --plot build/sim/run.png
+
+# A fuzz campaign (docs/reliability.md): FUZZ_SECONDS of libFuzzer (or FUZZ_RUNS executions) from the
+# kept corpus, merged back into mcu/fuzz/corpus/, then the Python targets; figures in build/fuzz.json.
+FUZZ_SECONDS  ?= 2400
+FUZZ_RUNS     ?= 0
+FUZZ_JOBS     ?= 1
+FUZZ_EXAMPLES ?= 20000
+fuzz: $(STAMP)
+	$(MAKE) -C mcu fuzz
+	$(PY) mcu/fuzz/campaign.py --seconds $(FUZZ_SECONDS) --runs $(FUZZ_RUNS) --jobs $(FUZZ_JOBS) \
+	    --examples $(FUZZ_EXAMPLES)
 
 clean:
 	rm -rf build mcu/build

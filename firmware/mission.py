@@ -130,7 +130,7 @@ def parse_mission(data, cfg: Config, path: str = "<mission>") -> Mission:
 
     def color(st: dict, key: str, where: str) -> str:
         c = st.get(key)
-        if c not in colors:
+        if not isinstance(c, str) or c not in colors:      # (a list or table is no name either)
             fail(f"{where}.{key}", f"no colour profile named {c!r} (have {', '.join(sorted(colors))})")
         if c == m.marker_color:
             fail(f"{where}.{key}", f"{c!r} is the marker colour ([mission] marker_color)")
@@ -144,7 +144,7 @@ def parse_mission(data, cfg: Config, path: str = "<mission>") -> Mission:
         if not isinstance(st, dict):
             fail(where, f"expected a table / object, got {st!r}")
         do = st.get("do")
-        if do not in allowed:
+        if not isinstance(do, str) or do not in allowed:
             fail(f"{where}.do", f"expected one of {', '.join(allowed)}, got {do!r}")
         for k in st:
             if k not in allowed[do]:
@@ -154,7 +154,7 @@ def parse_mission(data, cfg: Config, path: str = "<mission>") -> Mission:
         elif do == "fork":
             take = st.get("take")
             within = number(st, "within_m", where, m.fork_within_m, 0.1, 1000.0)
-            if take in TAKES:
+            if isinstance(take, str) and take in TAKES:
                 steps.append(Step(FORK, take=TAKES[take], within_m=within))
             elif isinstance(take, str):
                 steps.append(Step(FORK, color=color(st, "take", where), take=TAKE_COLOR, within_m=within))
