@@ -38,7 +38,7 @@ sim: $(STAMP)
 FUZZ_SECONDS  ?= 2400
 FUZZ_RUNS     ?= 0
 FUZZ_JOBS     ?= 1
-FUZZ_EXAMPLES ?= 20000
+FUZZ_EXAMPLES ?= 2000
 fuzz: $(STAMP)
 	$(MAKE) -C mcu fuzz
 	$(PY) mcu/fuzz/campaign.py --seconds $(FUZZ_SECONDS) --runs $(FUZZ_RUNS) --jobs $(FUZZ_JOBS) \

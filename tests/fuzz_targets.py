@@ -42,9 +42,11 @@ def _frame_chunks():
     from firmware import protocol as P
     valid = st.builds(lambda t, s, p: P.frame_bytes(t, s, p), st.integers(0, 255), st.integers(0, 65535),
                       st.binary(max_size=P.MAX_PAYLOAD))
-    sized = st.builds(lambda t, s, n: P.frame_bytes(t, s, bytes(n)),
-                      st.sampled_from(sorted(P.PAYLOAD_SIZE)), st.integers(0, 65535), st.integers(0, 8))
-    piece = st.one_of(st.binary(max_size=90), valid, sized,
+    # a known type with its payload size, one byte short, one too many, or empty
+    sized = st.builds(lambda t, s, d: P.frame_bytes(t, s, bytes(max(0, P.PAYLOAD_SIZE[t] + d) if d < 9 else 0)),
+                      st.sampled_from(sorted(P.PAYLOAD_SIZE)), st.integers(0, 65535),
+                      st.sampled_from([-1, 0, 0, 1, 9]))
+    piece = st.one_of(st.binary(max_size=90), valid, sized, sized,
                       st.builds(lambda f, i, b: f[:i] + bytes([b]) + f[i + 1:], valid, st.integers(0, 80),
                                 st.integers(0, 255)))
     return st.tuples(st.lists(piece, max_size=12), st.lists(st.integers(1, 40), max_size=10))
@@ -117,6 +119,13 @@ def gcs_rig(signed: bool) -> GcsRig:
     if signed not in _RIGS:
         _RIGS[signed] = GcsRig(signed)
     return _RIGS[signed]
+
+
+def close_rigs() -> None:
+    """Close the GCS links the gcs targets opened (they stay open across examples)."""
+    for rig in _RIGS.values():
+        rig.close()
+    _RIGS.clear()
 
 
 def _gcs_messages():
@@ -218,9 +227,13 @@ def _toml(v: Any) -> str:
 _SCALAR = st.one_of(st.integers(-2 ** 70, 2 ** 70), st.integers(-5, 5000), st.floats(), st.booleans(),
                     st.text(max_size=12), st.sampled_from(["yellow", "fast", "paper", "serial", "can", "",
                                                            "udpin:127.0.0.1:0", "/dev/null", "sim"]))
-_VALUE = st.recursive(_SCALAR, lambda inner: st.one_of(st.lists(inner, max_size=4),
-                                                     st.dictionaries(st.text(max_size=6), inner, max_size=3)),
-                      max_leaves=6)
+
+
+def _nested(inner):
+    return st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=6), inner, max_size=3))
+
+
+_VALUE = st.recursive(_SCALAR, _nested, max_leaves=6)
 
 
 def _config_text():
@@ -367,8 +380,7 @@ def main(argv: list[str] | None = None) -> int:
         figures[f"fuzz_py_{name}_findings"] = int(finding is not None)
         print(f"{name}: {n} examples in {time.monotonic() - t0:.0f} s, "
               + ("FINDING: " + finding if finding else "nothing found"), flush=True)
-    for rig in _RIGS.values():
-        rig.close()
+    close_rigs()
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n")
     return 1 if any(figures[k] for k in figures if k.endswith("_findings")) else 0

@@ -15,9 +15,7 @@ EXAMPLES = 40                   # per target: a few seconds each on a loaded mac
 @pytest.fixture(scope="module", autouse=True)
 def _close_rigs():
     yield
-    for rig in fuzz_targets._RIGS.values():
-        rig.close()
-    fuzz_targets._RIGS.clear()
+    fuzz_targets.close_rigs()
 
 
 @pytest.mark.parametrize("name", sorted(fuzz_targets.TARGETS))
@@ -41,7 +39,7 @@ def test_mission_step_with_a_list_or_table_for_a_name_is_one_line(step):
 
 def test_the_targets_would_report_a_crash():
     """A target that raises anything but the loader's own error is a finding, not a pass."""
-    fuzz_targets.TARGETS["_broken"] = (fuzz_targets._config_text, lambda text: 1 / 0)
+    fuzz_targets.TARGETS["_broken"] = (fuzz_targets.TARGETS["config"][0], lambda text: 1 / 0)
     try:
         n, finding = fuzz_targets.run("_broken", 5)
     finally:

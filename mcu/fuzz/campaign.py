@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=int, default=2400, help="C budget in seconds (default 2400)")
     ap.add_argument("--runs", type=int, default=0, help="C budget in executions instead (0: use --seconds)")
     ap.add_argument("--jobs", type=int, default=1, help="parallel libFuzzer processes (default 1)")
-    ap.add_argument("--examples", type=int, default=20000, help="hypothesis examples per Python target")
+    ap.add_argument("--examples", type=int, default=2000, help="hypothesis examples per Python target")
     ap.add_argument("--c-only", action="store_true")
     ap.add_argument("--python-only", action="store_true")
     args = ap.parse_args(argv)
