@@ -39,7 +39,8 @@ def test_mission_step_with_a_list_or_table_for_a_name_is_one_line(step):
 
 def test_the_targets_would_report_a_crash():
     """A target that raises anything but the loader's own error is a finding, not a pass."""
-    fuzz_targets.TARGETS["_broken"] = (fuzz_targets.TARGETS["config"][0], lambda text: 1 / 0)
+    from hypothesis import strategies as st
+    fuzz_targets.TARGETS["_broken"] = (lambda: st.just(""), lambda text: 1 / 0)
     try:
         n, finding = fuzz_targets.run("_broken", 5)
     finally:
