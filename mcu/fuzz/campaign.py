@@ -5,21 +5,23 @@
 C: libFuzzer's `mcu/build/fuzz/fuzz_frames` (frame decoder + command handler under ASan/UBSan, built by
 `make -C mcu fuzz`) from the kept corpus (mcu/fuzz/corpus/ and mcu/fuzz/regressions/) in a scratch copy
 (build/fuzz/work/), for `--seconds` (FUZZ_SECONDS) or `--runs` (FUZZ_RUNS) in `--jobs` processes; then
-`-merge=1` adds to mcu/fuzz/corpus/ only the inputs that reach coverage it did not have (the kept
-corpus stays small; commit what it added). A crash stops the run and leaves its input in
+`-merge=1` of the kept corpus and the work directory into an empty one keeps the smallest set with
+every feature, which replaces the hash-named files of mcu/fuzz/corpus/ (the named seeds stay; commit
+the change). A crash stops the run and leaves its input in
 build/fuzz/artifacts/: keep it in mcu/fuzz/regressions/ under a name saying what broke.
 
 Python: `python -m tests.fuzz_targets --examples N` (hypothesis; the same targets `make test` runs
 with a few examples each).
 
 build/fuzz.json gets `fuzz_c_execs`, `fuzz_c_crashes`, `fuzz_c_seconds`, `fuzz_c_execs_per_s`,
-`fuzz_c_cov_edges`, `fuzz_c_features`, `fuzz_c_corpus_files`, `fuzz_c_corpus_added`, and per Python
+`fuzz_c_cov_edges`, `fuzz_c_features`, `fuzz_c_corpus_files` / `_added` / `_bytes`, and per Python
 target `fuzz_py_<target>_examples` / `_findings`; `python -m bench fuzz` copies them into build/bench.json.
 Exit 0 when nothing was found.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import re
 import shutil
@@ -68,9 +70,7 @@ def c_campaign(seconds: int | None, runs: int | None, jobs: int) -> dict:
     found = sorted(p.name for p in artifacts.iterdir() if p.name.startswith(ARTIFACT_PREFIXES))
     before = {p.name for p in _inputs(CORPUS)}
     if not found:
-        merge = subprocess.run([str(FUZZER), "-merge=1", str(CORPUS), str(work)], capture_output=True,
-                               text=True, cwd=OUT)
-        (OUT / "merge.log").write_text(merge.stderr)
+        minimise(work)
     added = sorted({p.name for p in _inputs(CORPUS)} - before)
     figures = {
         "fuzz_c_execs": execs, "fuzz_c_crashes": len(found), "fuzz_c_seconds": round(seconds_run, 1),
@@ -78,11 +78,34 @@ def c_campaign(seconds: int | None, runs: int | None, jobs: int) -> dict:
         "fuzz_c_cov_edges": max((c for c, _ in cov), default=0),
         "fuzz_c_features": max((f for _, f in cov), default=0),
         "fuzz_c_corpus_files": len(_inputs(CORPUS)), "fuzz_c_corpus_added": len(added),
+        "fuzz_c_corpus_bytes": sum(p.stat().st_size for p in _inputs(CORPUS)),
         "fuzz_c_jobs": jobs, "fuzz_c_exit": rc,
     }
     if found:
         figures["fuzz_c_artifacts"] = ", ".join(found)
     return figures
+
+
+def minimise(work: Path) -> int:
+    """`-merge=1` of the kept corpus and `work` into an empty directory (the smallest set libFuzzer
+    finds with every feature of both); the kept corpus becomes the named seeds plus that set."""
+    merged = OUT / "merged"
+    shutil.rmtree(merged, ignore_errors=True)
+    merged.mkdir(parents=True)
+    proc = subprocess.run([str(FUZZER), "-merge=1", str(merged), str(CORPUS), str(work)],
+                          capture_output=True, text=True, cwd=OUT)
+    (OUT / "merge.log").write_text(proc.stderr)
+    if proc.returncode != 0:
+        raise SystemExit(f"fuzz: -merge=1 failed ({proc.returncode}); see {OUT / 'merge.log'}")
+    hashed = re.compile(r"^[0-9a-f]{40}$")
+    seeds = {hashlib.sha1(p.read_bytes()).hexdigest() for p in _inputs(CORPUS) if not hashed.match(p.name)}
+    for p in _inputs(CORPUS):
+        if hashed.match(p.name):
+            p.unlink()
+    for p in _inputs(merged):
+        if p.name not in seeds:
+            shutil.copy(p, CORPUS / p.name)
+    return len(_inputs(CORPUS))
 
 
 def python_campaign(examples: int) -> dict:
@@ -102,8 +125,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--examples", type=int, default=2000, help="hypothesis examples per Python target")
     ap.add_argument("--c-only", action="store_true")
     ap.add_argument("--python-only", action="store_true")
+    ap.add_argument("--minimise-only", action="store_true",
+                    help="only re-minimise mcu/fuzz/corpus with the last campaign's build/fuzz/work")
     args = ap.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
+    if args.minimise_only:
+        print(f"mcu/fuzz/corpus: {minimise(OUT / 'work')} files")
+        return 0
     figures = json.loads(JSON_OUT.read_text()) if JSON_OUT.exists() else {}
     if not args.python_only:
         figures.update(c_campaign(args.seconds, args.runs, args.jobs))
