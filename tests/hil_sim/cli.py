@@ -436,7 +436,8 @@ class LoopProcess:
         self.shm_path = shm_dir / f"ains-sim-{os.getpid()}-{id(self) & 0xffff:x}"
         self.bridge = SimBridge.create(self.shm_path, cfg.camera.width, cfg.camera.height)
         try:
-            self._start(cfg, controller, port, workdir, gcs, link, realtime, wait_arm)
+            self._start(cfg, controller, port, workdir, gcs, link, realtime, wait_arm,
+                        vehicle_tables)
         except BaseException:        # a failed start, or a signal while it waits: the block goes too
             self.bridge.close()
             if getattr(self, "proc", None) is not None and self.proc.poll() is None:
@@ -444,7 +445,8 @@ class LoopProcess:
                 self.proc.wait()
             raise
 
-    def _start(self, cfg, controller, port, workdir, gcs, link, realtime, wait_arm) -> None:
+    def _start(self, cfg, controller, port, workdir, gcs, link, realtime, wait_arm,
+               vehicle_tables) -> None:
         """Write the overlay, start the vehicle program and wait until it attached to the bridge."""
         import subprocess
         world = self.world
