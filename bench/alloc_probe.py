@@ -19,7 +19,7 @@ import tracemalloc
 
 from firmware import protocol as P
 from firmware import vehicle_state as VS
-from firmware.__main__ import StartError, build_vehicle, release
+from firmware.__main__ import StartError, build_vehicle, release, start_readers
 from firmware.config import ConfigError, load_config
 from firmware.logs import setup_logging
 
@@ -46,8 +46,10 @@ def alloc_check(loop, warmup: int, max_ticks: int) -> dict:
     gc_before = loop.gc_collections
     frame_bytes = loop.frame.nbytes
     fnmatch.fnmatch(tracemalloc.__file__, tracemalloc.__file__)   # compile the filter's regex
-    tracemalloc.start(4)                                         # before tracing: not ours
-    ignore = [tracemalloc.Filter(False, tracemalloc.__file__)]
+    tracemalloc.start(TRACE_FRAMES)                              # before tracing: not ours
+    ignore = [tracemalloc.Filter(False, tracemalloc.__file__),
+              # the recorder's threads allocate (JSON, JPEG, MCAP) by design, beside the tick
+              tracemalloc.Filter(False, READER_FILES, all_frames=True)]
     tracemalloc.take_snapshot().filter_traces(ignore)            # warms isinstance caches: not ours
     loop.run(traced_warmup)
     events0 = loop.p.events.head
@@ -85,6 +87,10 @@ def alloc_check(loop, warmup: int, max_ticks: int) -> dict:
             "frames": loop.frames, "events": events, "top": top}
 
 
+TRACE_FRAMES = 16          # deep enough that a reader thread's allocation shows its own frame
+READER_FILES = "*/firmware/record/*"
+
+
 def _in_decoder_pool(traceback) -> bool:
     """An allocation made growing the link decoder's Frame pool (Frame() and the pool's append)."""
     lines, first = inspect.getsourcelines(P.Frame.__init__)
@@ -109,10 +115,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, StartError) as exc:
         print(f"alloc_probe: {exc}", file=sys.stderr)
         return 1
+    recorder = start_readers(loop.cfg, loop)         # as `python -m firmware` runs (if enabled)
     try:
-        print(json.dumps({"alloc": alloc_check(loop, args.warmup, args.max_ticks)}), flush=True)
+        rep = alloc_check(loop, args.warmup, args.max_ticks)
+        rep["recording"] = recorder is not None
+        print(json.dumps({"alloc": rep}), flush=True)
     finally:
         release(loop, "max ticks")
+        if recorder is not None:
+            recorder.stop()
     return 0
 
 

@@ -101,7 +101,32 @@ def _open_parts(cfg: Config, opened: list, notifier):
     return Parts(clock=clock, camera=camera, link=link, session=session, detector=detector,
                  controller=controller, sm=VS.VehicleStateMachine(cfg.loop), events=events,
                  pacer=pacer, notifier=notifier, mission=mission, button=button,
-                 realtime_applied=realtime)
+                 realtime_applied=realtime, **taps(cfg))
+
+
+def taps(cfg: Config) -> dict:
+    """The taps (firmware/taps.py) the enabled readers need, one of each shared by all of them,
+    sized for the most demanding; None = no reader wants it (the tick then skips the copy)."""
+    from firmware.taps import FrameTap, SnapshotTap
+    frames = ticks = 0
+    if cfg.record.enabled:
+        from firmware.record import tap_slots
+        f, t = tap_slots(cfg)
+        frames, ticks = max(frames, f), max(ticks, t)
+    cam = cfg.camera
+    return {"frame_tap": FrameTap(frames, cam.height, cam.width) if frames else None,
+            "snapshot_tap": SnapshotTap(ticks, cfg.vision.bands) if ticks else None}
+
+
+def start_readers(cfg: Config, loop):
+    """The snapshot readers that run beside the loop in this process: the recorder (docs/recording.md).
+    A reader that cannot start is logged and left out: it must not keep the vehicle from running."""
+    from firmware.record import RecordError, start_recorder
+    try:
+        return start_recorder(cfg, loop.p)
+    except RecordError as exc:
+        log.warning("record: not recording: %s", exc)
+        return None
 
 
 def _mission(cfg: Config, events):
@@ -210,10 +235,10 @@ def run(argv: list[str]) -> int:
             return 1
     signal.signal(signal.SIGTERM, lambda signum, frame: loop.commands.stop())
     signal.signal(signal.SIGINT, lambda signum, frame: loop.commands.stop())
-    return _run_loop(loop, gcs, args)
+    return _run_loop(loop, gcs, args, start_readers(cfg, loop))
 
 
-def _run_loop(loop, gcs, args) -> int:
+def _run_loop(loop, gcs, args, recorder=None) -> int:
     from firmware.hal.pacer import PacerError
     rc, reason = 0, "signal"
     try:
@@ -229,6 +254,8 @@ def _run_loop(loop, gcs, args) -> int:
         if gcs is not None:
             gcs.stop()
         release(loop, reason)
+        if recorder is not None:
+            recorder.stop()                 # after release: the shutdown ticks are in the taps
     return rc
 
 

@@ -203,6 +203,21 @@ class MissionConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    enabled: bool = field()
+    directory: str = field()
+    file: str = field()
+    max_total_mb: float = rng(1.0, 10_000_000.0)
+    min_free_mb: float = rng(0.0, 10_000_000.0)
+    frame_fps: float = rng(0.0, 1000.0)
+    frame_format: str = choice("jpeg", "png")
+    jpeg_quality: int = rng(10, 100)
+    event_window_s: float = rng(0.0, 10.0)
+    queue_messages: int = rng(8, 100_000)
+    chunk_kib: int = rng(16, 65536)
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig
     vision: VisionConfig
@@ -214,6 +229,7 @@ class Config:
     gcs: GcsConfig
     control: ControlConfig
     mission: MissionConfig
+    record: RecordConfig
     sources: tuple[str, ...] = ()   # the files this was loaded from, defaults first
 
     @property
@@ -390,8 +406,10 @@ def _cross_checks(cfg: Config, origin: dict, default_path: str) -> None:
                   f"periods ([drive] telemetry_hz = {d.telemetry_hz})")
 
 
-def load_config(path: str | Path | None = None, overlay: str | Path | None = None) -> Config:
-    """Load the configuration: `path` (default: firmware/config.toml), then `overlay` laid over it.
+def load_config(path: str | Path | None = None, overlay: str | Path | None = None,
+                *more: str | Path) -> Config:
+    """Load the configuration: `path` (default: firmware/config.toml), then `overlay` laid over it
+    (then any further overlays in `more`, in order: the replay lays its own over a recording's).
 
     When `path` is not the defaults file it is itself laid over the defaults, so a user's file need
     only hold the keys it changes.
@@ -400,7 +418,7 @@ def load_config(path: str | Path | None = None, overlay: str | Path | None = Non
     data = _read_toml(DEFAULT_PATH)
     origin: dict[str, str] = {}
     sources = [default_path]
-    for extra in (path, overlay):
+    for extra in (path, overlay, *more):
         if extra is None or Path(extra).resolve() == DEFAULT_PATH.resolve():
             continue
         over = _read_toml(Path(extra))

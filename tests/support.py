@@ -78,13 +78,15 @@ def link_back(link, clock_ns: Callable[[], int] = time.monotonic_ns) -> bool:
 
 
 def write_config(path: Path, frames: Path | str, port: str, camera: dict | None = None,
-                 loop: dict | None = None, link: dict | None = None) -> Path:
+                 loop: dict | None = None, link: dict | None = None,
+                 record: dict | None = None) -> Path:
     """A vehicle config for a replay camera on `frames` and a link on `port` (tests and benches)."""
     sections = {
         "camera": {"backend": "replay", "replay_path": str(frames), "fps": 30, **(camera or {})},
         "link": {"port": port, "hello_timeout_s": 2.0, "link_timeout_ms": 1000, **(link or {})},
         "loop": {"controller": "paper", "auto_arm": True, "rate_hz": 100.0,
                  "status_period_s": 0.5, "line_lost_timeout_s": 0.3, **(loop or {})},
+        "record": {"directory": str(path.parent / "recordings"), **(record or {})},  # on, as by default
     }
     lines = []
     for name, table in sections.items():

@@ -17,14 +17,16 @@ WARMUP = 1_500
 
 
 @pytest.mark.timeout(240)
-def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path):
+@pytest.mark.parametrize("recording", [False, True], ids=["recorder-off", "recorder-on"])
+def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path, recording):
     build("host")
     frames = make_frames(tmp_path / "f", "L" * 12)
     with HostMcu(tmp_path / "mcu", plant=False) as mcu:
         cfg = write_config(tmp_path / "c.toml", frames, mcu.link_path,
                            camera={"replay_fps": 500.0},
                            link={"baud": 1000000, "link_timeout_ms": 2000},
-                           loop={"rate_hz": 500.0, "status_period_s": 1.0})
+                           loop={"rate_hz": 500.0, "status_period_s": 1.0},
+                           record={"enabled": recording, "frame_fps": 10.0})
         total = WARMUP + 2000 + MEASURED                 # warm-up, traced warm-up, measured
         r = subprocess.run([sys.executable, "-m", "bench.alloc_probe", "--config", str(cfg),
                             "--max-ticks", str(total), "--warmup", str(WARMUP)],
@@ -32,6 +34,7 @@ def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path):
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout.strip().splitlines()[-1])["alloc"]
     assert rep["warm"] and rep["state"] == "FOLLOWING", rep
+    assert rep["recording"] is recording          # the recorder's threads ran beside the tick
     assert rep["ticks"] >= MEASURED
     assert rep["frames"] >= MEASURED // 2                 # the ticks really ran the vision
     # Python ints held in records are replaced every tick, so live-memory accounting has a few
