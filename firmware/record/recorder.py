@@ -232,8 +232,10 @@ class Recorder:
         if ev and ev[0] - w <= t:
             return "event"
         if self._period_ns and t >= self._next_rate_ns:
-            nxt = self._next_rate_ns + self._period_ns
-            self._next_rate_ns = nxt if nxt > t else t + self._period_ns // 2   # keep the rate
+            nxt = self._next_rate_ns + self._period_ns       # keep the rate...
+            if self._next_rate_ns < 0 or nxt <= t:          # ...or start it here, a little early
+                nxt = t + self._period_ns - self._period_ns // 10   # so 99.999 ms counts as 100
+            self._next_rate_ns = nxt
             return "rate"
         return ""
 
@@ -256,7 +258,7 @@ class Recorder:
         self._disarmed_at = -1
         self.counts = Counts()
         self._offset_ns = time.time_ns() - s.t_ns
-        self._next_rate_ns = 0
+        self._next_rate_ns = -1
         self._put(("open", self._offset_ns, self._meta()), control=True)
 
     def _close(self) -> None:
