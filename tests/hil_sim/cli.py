@@ -27,6 +27,7 @@ from firmware.protocol import setpoint_units
 from tests.hil_sim.course import CourseError, load_course
 from tests.hil_sim.direct import CONTROLLERS, course_config, run_direct
 from tests.hil_sim.faults import FaultSpecError, parse_faults
+from tests.hil_sim.record import RecordingError
 
 DEFAULT_SPEED = 2.0
 BUILD = Path("build/sim")
@@ -52,6 +53,11 @@ def _run_parser() -> argparse.ArgumentParser:
                         "then ends only on completion, leaving the course, the time limit or Ctrl-C")
     p.add_argument("--report", default=None, help="report JSON path")
     p.add_argument("--plot", default=None, help="plot PNG path")
+    p.add_argument("--record", default=None, metavar="F.mcap",
+                   help="the vehicle program records the run into F, with the simulator's ground "
+                        "truth as extra channels (docs/recording.md)")
+    p.add_argument("--camera-replay", default=None, metavar="F.mcap",
+                   help="a recording's frames as the camera (open loop)")
     p.add_argument("--vehicle", choices=("auto", "process", "inproc", "direct"), default="auto",
                    help="where the vehicle computer runs (see docs/hil.md); default auto")
     p.add_argument("--config", default=None, help="vehicle config file laid over firmware/config.toml")
@@ -159,7 +165,8 @@ def pick_vehicle(vehicle: str, controller: str) -> str:
 
 def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = "auto", mcu: str = "host",
              clock: str = "lockstep", link: str = "uart", gcs: str | None = None, seed: int = 1,
-             progress=None, workdir: Path | None = None, wait_arm: bool = False) -> tuple[dict, object]:
+             progress=None, workdir: Path | None = None, wait_arm: bool = False,
+             record: str | None = None, camera_replay: str | None = None) -> tuple[dict, object]:
     """One run by whichever path `vehicle` names; returns (report, world)."""
     if wait_arm and not gcs:
         raise UsageError("--wait-arm: needs --gcs URL (a ground station must arm the vehicle)")
@@ -174,6 +181,9 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
     if gcs and mode != "process":
         raise UsageError(f"--gcs: the ground-station link is part of the vehicle program, which this "
                          f"run does not start (vehicle {mode}; use --vehicle process, --mcu host)")
+    if (record or camera_replay) and (mode != "process" or mcu != "host"):
+        raise UsageError(f"--record/--camera-replay: need the vehicle program with the host MCU "
+                         f"(this run: vehicle {mode}, MCU {mcu}; use --vehicle process --mcu host)")
     t0 = time.monotonic()
     if mode == "direct":
         rep, world = run_direct(course, cfg, controller, faults, seed=seed, progress=progress)
@@ -190,7 +200,10 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
                              "simulator yet (have host, qemu)")
         rep, world = run_hil(course, cfg, controller, faults, mode=mode, gcs=gcs, seed=seed,
                              progress=progress, workdir=workdir, link=link, clock=clock,
-                             wait_arm=wait_arm)
+                             wait_arm=wait_arm, record=record, camera_replay=camera_replay)
+    if record:
+        from tests.hil_sim.record import add_ground_truth
+        rep["record_truth_samples"] = add_ground_truth(record, world)
     rep["wall_s"] = round(time.monotonic() - t0, 3)
     return rep, world
 
@@ -405,7 +418,8 @@ class LoopProcess:
     virtual time go through the sim bridge, its setpoints through the link proxy to the MCU."""
 
     def __init__(self, cfg, controller: str, port: Path, workdir: Path, world, gcs: str | None,
-                 link: str = "uart", realtime: bool = False, wait_arm: bool = False) -> None:
+                 link: str = "uart", realtime: bool = False, wait_arm: bool = False,
+                 record: str | None = None) -> None:
         import os
         import subprocess
         from firmware.hal.sim_shm import SimBridge
@@ -424,6 +438,9 @@ class LoopProcess:
                                "speed_m_s": cfg.loop.speed_m_s})
         if gcs:
             tables["gcs"] = {"enabled": True, "url": gcs}
+        if cfg.record.enabled:
+            from tests.hil_sim.record import record_keys
+            tables["record"] = record_keys(record)
         self.overlay = workdir / "vehicle_overlay.toml"
         write_overlay(self.overlay, tables)
         args = [sys.executable, "-m", "firmware"]
@@ -574,7 +591,8 @@ def link_keys(link: str, port) -> dict:
 
 def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = None, seed: int = 1,
             progress=None, workdir: Path | None = None, link: str = "uart",
-            clock: str = "lockstep", wait_arm: bool = False) -> tuple[dict, object]:
+            clock: str = "lockstep", wait_arm: bool = False, record: str | None = None,
+            camera_replay: str | None = None) -> tuple[dict, object]:
     """Drive the course with the real MCU host build; `mode` = process | inproc.
 
     lockstep: the world owns time (above). realtime: the MCU runs its own 1 kHz clock, the vehicle
@@ -597,6 +615,9 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
         workdir = Path(tmp.name)
     world = World(course, cfg, faults, seed=seed, camera=controller != "ir")
     world.interactive = wait_arm
+    if camera_replay:
+        from tests.hil_sim.record import RecordedCamera
+        world.renderer = RecordedCamera(camera_replay, world, cfg.camera)
     realtime = clock == "realtime"
     mcu = HostMcu(workdir, clock=clock, drive=cfg.drive.type, can=link == "can")
     proxy = computer = None
@@ -606,7 +627,7 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
                           delay_us=PROCESSING_US if mode == "process" and not realtime else 0)
         if mode == "process":
             computer = LoopProcess(cfg, controller, proxy.path, workdir, world, gcs, link=link,
-                                   realtime=realtime, wait_arm=wait_arm)
+                                   realtime=realtime, wait_arm=wait_arm, record=record)
         else:
             computer = InprocComputer(cfg, controller, proxy.path, world, link=link)
         battery = world.vehicle.plant.battery_mv
@@ -686,8 +707,9 @@ def cmd_run(argv: list[str]) -> int:
     try:
         rep, world = run_once(course, cfg, args.controller, args.speed, faults, vehicle=args.vehicle,
                               mcu=args.mcu, clock=args.clock, link=args.link, gcs=args.gcs, seed=args.seed,
-                              progress=prog, wait_arm=args.wait_arm)
-    except UsageError as exc:
+                              progress=prog, wait_arm=args.wait_arm, record=args.record,
+                              camera_replay=args.camera_replay)
+    except (UsageError, RecordingError) as exc:
         prog.done()
         print(f"hil_sim run: {exc}", file=sys.stderr)
         return 2
