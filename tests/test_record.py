@@ -212,4 +212,4 @@ def test_channels_use_foxglove_schemas(tmp_path):
     r = Recording.open(rec.files[0])
     whys = [json.loads(m)["why"] for _, m in r.frames()]
     assert whys.count("event") >= 10                            # every frame 0.2 s before the loss
-    assert 3 <= whys.count("rate") <= 5                         # 10 fps of 0.4 s (+ the window)
+    assert whys.count("rate") == 2                              # 10 fps until the window: 20, 120 ms

@@ -42,6 +42,12 @@ _EVENT_STATES = (VS.FAULT, VS.LINE_LOST)
 _LOG_LEVEL = {VS.FAULT: 4, VS.LINE_LOST: 3}
 
 
+def _yield() -> None:
+    """Let the loop's thread have the GIL now if it waits for it: our work comes in small items,
+    so the loop waits at most one item (not the interpreter's 5 ms switch interval)."""
+    time.sleep(0)
+
+
 def tap_slots(cfg) -> tuple[int, int]:
     """(frame slots, snapshot slots) the recorder needs in the taps: the event window plus slack."""
     r = cfg.record
@@ -153,6 +159,7 @@ class Recorder:
                 continue
             n += 1
             self._tick(snap)
+            _yield()
         return n
 
     def _tick(self, s: VehicleSnapshot) -> None:
@@ -224,6 +231,7 @@ class Recorder:
                     self.counts.frames_dropped_tap += 1
                     continue
                 self._frame(self._img, t, tick, why)
+                _yield()
 
     def _why(self, t: int) -> str:
         ev, w = self._events, self._window_ns
@@ -318,6 +326,7 @@ class Recorder:
                 if kind == "msg":
                     if f is not None and f.add(item[1], item[2], item[3]):
                         f = self._caps(f, period)       # a chunk went to the disk
+                    _yield()
                 elif kind == "open":
                     period += 1
                     f = self._open_file(item[1], item[2], period, 1)
