@@ -10,7 +10,6 @@ GcsLink over LoopPort and that ground station talking to it.
 """
 from __future__ import annotations
 
-import gc
 import os
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from pathlib import Path
 from firmware.config import load_config, replace
 from firmware.gcs import GcsLink, GcsView
 from firmware.gcs.loop_port import LoopPort
+from bench._rig import gc_back, replay_rig
 
 REPO = Path(__file__).resolve().parents[1]
 LOOP_HZ = 100
@@ -156,50 +156,35 @@ def _loop_run(cfg_path: Path, with_gcs: bool) -> dict:
             link.stop()
         if client is not None:
             client.wait(30)
-        if loop._on_gc in gc.callbacks:    # the loop froze and disabled the GC at READY
-            gc.callbacks.remove(loop._on_gc)
-        gc.unfreeze()
-        gc.enable()
+        gc_back(loop)
 
 
 def loop_jitter() -> dict[str, float | int | str]:
-    sys.path.insert(0, str(REPO))
-    from tests.hil_sim.mcu_runner import HostMcu, build
-    from tests.support import write_config
-    from tests.synth_frames import make_frames
+    with replay_rig("bench-gcs-", LOOP_HZ) as (tmp, cfg):
+        fifo = cfg.with_name("fifo.toml")
+        fifo.write_text(cfg.read_text() + "[realtime]\nsched_priority = 50\n")
+        out: dict[str, float | int | str] = {}
+        for path, sfx in ((cfg, ""), (fifo, "_fifo")):
+            runs: dict[bool, list[dict]] = {False: [], True: []}
+            for _ in range(PAIRS):               # interleaved, so a load change hits both sides
+                for with_gcs in (False, True):
+                    runs[with_gcs].append(_loop_run(path, with_gcs))
+            if sfx and "sched_fifo" not in runs[True][0].get("realtime", ()):
+                out["loop_jitter_p99_us_gcs_fifo_error"] = "SCHED_FIFO not permitted here"
+                continue
 
-    build("host")
-    with tempfile.TemporaryDirectory(prefix="bench-gcs-") as tmp:
-        tmp = Path(tmp)
-        frames = make_frames(tmp / "f", "L" * 12)
-        with HostMcu(tmp / "mcu", plant=False) as mcu:
-            cfg = write_config(tmp / "c.toml", frames, mcu.link_path,
-                               camera={"replay_fps": float(LOOP_HZ)},
-                               loop={"rate_hz": float(LOOP_HZ), "status_period_s": 2.0})
-            fifo = cfg.with_name("fifo.toml")
-            fifo.write_text(cfg.read_text() + "[realtime]\nsched_priority = 50\n")
-            out: dict[str, float | int | str] = {}
-            for path, sfx in ((cfg, ""), (fifo, "_fifo")):
-                runs: dict[bool, list[dict]] = {False: [], True: []}
-                for _ in range(PAIRS):               # interleaved, so a load change hits both sides
-                    for with_gcs in (False, True):
-                        runs[with_gcs].append(_loop_run(path, with_gcs))
-                if sfx and "sched_fifo" not in runs[True][0].get("realtime", ()):
-                    out["loop_jitter_p99_us_gcs_fifo_error"] = "SCHED_FIFO not permitted here"
-                    continue
+            def mean(with_gcs: bool, key: str) -> float:
+                return round(sum(r[key] for r in runs[with_gcs]) / len(runs[with_gcs]), 1)
 
-                def mean(with_gcs: bool, key: str) -> float:
-                    return round(sum(r[key] for r in runs[with_gcs]) / len(runs[with_gcs]), 1)
-
-                out.update({
-                    "loop_jitter_p99_us_nogcs" + sfx: mean(False, "jitter_p99_us"),
-                    "loop_jitter_p99_us_gcs" + sfx: mean(True, "jitter_p99_us"),
-                    "loop_jitter_max_us_nogcs" + sfx: mean(False, "jitter_max_us"),
-                    "loop_jitter_max_us_gcs" + sfx: mean(True, "jitter_max_us"),
-                    "loop_tick_cpu_us_gcs" + sfx: mean(True, "tick_cpu_p50_us"),
-                    "loop_missed_ticks_gcs" + sfx: sum(r["missed"] for r in runs[True]),
-                    "gcs_loop_rx_messages" + sfx: sum(r["gcs"]["rx_messages"] for r in runs[True]),
-                })
+            out.update({
+                "loop_jitter_p99_us_nogcs" + sfx: mean(False, "jitter_p99_us"),
+                "loop_jitter_p99_us_gcs" + sfx: mean(True, "jitter_p99_us"),
+                "loop_jitter_max_us_nogcs" + sfx: mean(False, "jitter_max_us"),
+                "loop_jitter_max_us_gcs" + sfx: mean(True, "jitter_max_us"),
+                "loop_tick_cpu_us_gcs" + sfx: mean(True, "tick_cpu_p50_us"),
+                "loop_missed_ticks_gcs" + sfx: sum(r["missed"] for r in runs[True]),
+                "gcs_loop_rx_messages" + sfx: sum(r["gcs"]["rx_messages"] for r in runs[True]),
+            })
     out["gcs_bench_loadavg_1min"] = round(os.getloadavg()[0], 2)
     return out
 

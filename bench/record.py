@@ -10,16 +10,13 @@ are nearer (about 40 KB per JPEG frame).
 """
 from __future__ import annotations
 
-import gc
 import os
-import sys
-import tempfile
 import time
 from pathlib import Path
 
+from bench._rig import gc_back, replay_rig
 from firmware.config import load_config
 
-REPO = Path(__file__).resolve().parents[1]
 LOOP_HZ = 30
 LOOP_SECONDS = 12.0
 PAIRS = 2                        # off / on, interleaved, so a load change hits both sides
@@ -44,10 +41,7 @@ def _loop_run(cfg_path: Path, recording: bool, directory: Path) -> dict:
         if recorder is not None:
             recorder.stop()
         elapsed = time.monotonic() - t0
-        if loop._on_gc in gc.callbacks:    # the loop froze and disabled the GC at READY
-            gc.callbacks.remove(loop._on_gc)
-        gc.unfreeze()
-        gc.enable()
+        gc_back(loop)
     if recorder is not None:
         size = sum(p.stat().st_size for p in recorder.files)
         span_s = 0.0
@@ -65,23 +59,11 @@ def _loop_run(cfg_path: Path, recording: bool, directory: Path) -> dict:
 
 
 def measure() -> dict[str, float | int | str]:
-    sys.path.insert(0, str(REPO))
-    from tests.hil_sim.mcu_runner import HostMcu, build
-    from tests.support import write_config
-    from tests.synth_frames import make_frames
-
-    build("host")
-    with tempfile.TemporaryDirectory(prefix="bench-record-") as tmp:
-        tmp = Path(tmp)
-        frames = make_frames(tmp / "f", "L" * 12)
-        with HostMcu(tmp / "mcu", plant=False) as mcu:
-            cfg = write_config(tmp / "c.toml", frames, mcu.link_path,
-                               camera={"replay_fps": float(LOOP_HZ), "fps": LOOP_HZ},
-                               loop={"rate_hz": float(LOOP_HZ), "status_period_s": 2.0})
-            runs: dict[bool, list[dict]] = {False: [], True: []}
-            for k in range(PAIRS):
-                for recording in (False, True):
-                    runs[recording].append(_loop_run(cfg, recording, tmp / f"rec{k}"))
+    runs: dict[bool, list[dict]] = {False: [], True: []}
+    with replay_rig("bench-record-", LOOP_HZ, fps=LOOP_HZ) as (tmp, cfg):
+        for k in range(PAIRS):
+            for recording in (False, True):
+                runs[recording].append(_loop_run(cfg, recording, tmp / f"rec{k}"))
 
     def mean(recording: bool, key: str) -> float:
         return round(sum(r[key] for r in runs[recording]) / len(runs[recording]), 1)
