@@ -7,13 +7,19 @@ from __future__ import annotations
 import base64
 import collections
 import json
+import os
+import signal
 import subprocess
 import sys
+import threading
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Message as MessageRecord
+from mcap.stream_reader import StreamReader
 
 from firmware.config import load_config
 from firmware.record import schemas
@@ -22,7 +28,7 @@ from tests.hil_sim.cli import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 from tests.hil_sim.record import TOPIC_POSE, TOPIC_TRUTH
-from tests.support import REPO
+from tests.support import REPO, wait_until
 
 SPEED = 1.0
 
@@ -179,3 +185,59 @@ def test_camera_replay_drives_the_loop_on_the_recorded_frames(jpeg_run, tmp_path
         assert diff < 4.0, (t2, diff)
         checked += 1
     assert checked >= 5
+
+
+def _vehicle_pid() -> int | None:
+    """The vehicle program this test process started (LoopProcess's child), from /proc."""
+    me = os.getpid()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmd = (stat.parent / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if int(fields[1]) == me and b"firmware" in cmd and b"-m" in cmd:
+            return int(stat.parent.name)
+    return None
+
+
+def test_sigkill_of_the_vehicle_program_leaves_a_readable_file_that_the_next_run_recovers(tmp_path):
+    path = tmp_path / "killed.mcap"
+    part = path.with_name(path.name + ".part")
+    failed: list[BaseException] = []
+
+    def slow_drive():
+        (tmp_path / "a").mkdir()
+        try:
+            cfg_file = tmp_path / "a" / "user.toml"
+            cfg_file.write_text("")
+            run_once(load_course("straight.json"), load_config(cfg_file), "ains", 0.3,
+                     parse_faults(""), vehicle="process", record=str(path))
+        except BaseException as exc:     # noqa: BLE001 (the run fails: its vehicle was killed)
+            failed.append(exc)
+
+    th = threading.Thread(target=slow_drive)
+    th.start()
+    try:
+        wait_until(lambda: part.exists() and part.stat().st_size > 300_000 or not th.is_alive(),
+                   60.0, "the recording to pass its first chunk")
+        pid = _vehicle_pid()
+        assert pid is not None and th.is_alive() and part.exists()
+        os.kill(pid, signal.SIGKILL)
+    finally:
+        th.join(60)
+    assert failed and "exited" in str(failed[0]), failed
+    seqs, err = [], None
+    try:
+        for r in StreamReader(open(part, "rb"), emit_chunks=False).records:
+            if isinstance(r, MessageRecord) and r.channel_id == 1:
+                seqs.append(json.loads(r.data)["seq"])
+    except Exception as exc:             # noqa: BLE001 (the torn end)
+        err = exc
+    assert err is not None and len(seqs) >= 10 and seqs == list(range(1, len(seqs) + 1))
+    (tmp_path / "b").mkdir()
+    _drive(path, tmp_path / "b")          # the next start in that directory
+    recovered = Recording.open(tmp_path / "killed-recovered.mcap")
+    assert [s["seq"] for s in recovered.snapshots] == seqs
+    assert recovered.meta["ains.recovered"]["from"] == part.name
+    assert not part.exists() and Recording.open(path).snapshots[0]["seq"] == 1   # the new run's

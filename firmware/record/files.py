@@ -140,11 +140,13 @@ class McapFile:
         return self.path
 
 
-def recover(part: Path, chunk_bytes: int = 256 * 1024) -> tuple[Path | None, int, str]:
+def recover(part: Path, chunk_bytes: int = 256 * 1024,
+            out: Path | None = None) -> tuple[Path | None, int, str]:
     """Rewrite a killed recording (`NAME.mcap.part`) as a finished `NAME.mcap` holding every whole
     record up to where it broke, with metadata `ains.recovered`; the `.part` is removed.
-    Returns (the new file or None when nothing was readable, messages kept, why it stopped)."""
-    out = part.with_name(part.name[:-len(PART)])
+    `out` names the new file instead. Returns (the new file or None when nothing was readable,
+    messages kept, why it stopped)."""
+    out = out or part.with_name(part.name[:-len(PART)])
     if out.exists():
         out = unused(out)
     kept, why = 0, "end of file"

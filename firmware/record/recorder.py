@@ -29,7 +29,7 @@ import numpy as np
 
 from firmware import vehicle_state as VS
 from firmware.record import schemas
-from firmware.record.files import (McapFile, RecordError, build_id, file_name, free_mb, prune,
+from firmware.record.files import (PART, McapFile, RecordError, build_id, file_name, free_mb, prune,
                                    recordings, recover, unused)
 from firmware.snapshot import VehicleSnapshot
 
@@ -350,8 +350,12 @@ class Recorder:
         for part in recordings(self.directory):
             if not part.name.endswith(".part"):
                 continue
+            out = None
+            if self.fixed is not None and part.name == self.fixed.name + PART:
+                # the fixed file is about to be written again: keep the killed run beside it
+                out = self.fixed.with_name(self.fixed.stem + "-recovered" + self.fixed.suffix)
             try:
-                out, kept, why = recover(part, self.r.chunk_kib * 1024)
+                out, kept, why = recover(part, self.r.chunk_kib * 1024, out)
             except (OSError, RecordError) as exc:
                 log.warning("record: %s: cannot recover: %s", part, exc)
                 continue

@@ -727,6 +727,8 @@ def cmd_run(argv: list[str]) -> int:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
         print(f"  report {args.report}")
+    if args.record:
+        print(f"  recording {args.record} (python -m firmware.replay {args.record})")
     if args.plot:
         from tests.hil_sim.plot import write_plot
         write_plot(args.plot, course, world.recorder.series(), rep)
