@@ -85,6 +85,22 @@ def test_size_cap_deletes_the_oldest_recordings_first(tmp_path):
         assert Recording.open(p).snapshots                     # what is left opens whole
 
 
+def test_a_long_wait_disarmed_is_neither_recorded_nor_counted_as_drops(tmp_path):
+    cfg = record_config(tmp_path, frame_fps=10.0)
+    feed = Feeder(cfg)
+    rec = Recorder(cfg, feed.frame_tap, feed.snapshot_tap).start()
+    feed.ticks(150, VS.READY)                    # 3 s: more than the frame tap holds
+    feed.ticks(25, VS.FOLLOWING)
+    rec.stop()
+    (path,) = rec.files
+    r = Recording.open(path)
+    st = {k: int(v) for k, v in r.meta["ains.statistics"].items()}
+    assert st["frames_dropped_tap"] == st["snapshots_dropped_tap"] == 0, st
+    assert [s["seq"] for s in r.snapshots] == list(range(151, 176))
+    first = min(t for t, _ in r.frames())
+    assert first >= (151 - 0.2 * RATE_HZ) * (1_000_000_000 // RATE_HZ)   # at most the window before
+
+
 def test_free_space_floor_stops_recording_with_a_warning(tmp_path, caplog, monkeypatch):
     import firmware.record.recorder as R
     free = iter([1000.0] + [10.0] * 1000)                      # MB: enough at the start, then not

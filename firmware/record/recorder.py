@@ -173,6 +173,7 @@ class Recorder:
                 self._begin(s)
             else:
                 self._state = s.state
+                self._frames(t - self._window_ns)       # decided, not kept: no period is open
                 return
         if s.state != self._state:
             self._transition(s)
@@ -214,12 +215,13 @@ class Recorder:
         tap = self.frame_tap
         if tap is None:
             return
+        lost = tap.head - tap.size + 1 - self._frame_next
+        if lost > 0:                              # overwritten before they were decided
+            self._frame_next += lost
+            if self._open:
+                self.counts.frames_dropped_tap += lost
         while self._frame_next < tap.head:
             i = self._frame_next
-            if tap.head - i >= tap.size:          # overwritten before it was decided
-                self._frame_next += 1
-                self.counts.frames_dropped_tap += 1
-                continue
             t = tap.time_of(i)
             if t > until_ns:
                 return
