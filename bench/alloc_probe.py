@@ -54,19 +54,20 @@ def alloc_check(loop, warmup: int, max_ticks: int) -> dict:
     loop.run(traced_warmup)
     events0 = loop.p.events.head
     ticks0 = loop.scheduler.ticks
-    snap0 = tracemalloc.take_snapshot().filter_traces(ignore)
+    snap0 = _snapshot()
     base, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
     loop.run(half)
     _, peak1 = tracemalloc.get_traced_memory()         # before a snapshot adds its own memory
-    snap_mid = tracemalloc.take_snapshot().filter_traces(ignore)
+    snap_mid = _snapshot()
     ticks_mid = loop.scheduler.ticks
     base_mid, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
     loop.run(measured - half)
     _, peak2 = tracemalloc.get_traced_memory()
-    snap1 = tracemalloc.take_snapshot().filter_traces(ignore)
+    snap1 = _snapshot()
     tracemalloc.stop()
+    snap0, snap_mid, snap1 = (s.filter_traces(ignore) for s in (snap0, snap_mid, snap1))
     ran = loop.scheduler.ticks - ticks0
     second = loop.scheduler.ticks - ticks_mid
     events = loop.p.events.head - events0
@@ -85,6 +86,15 @@ def alloc_check(loop, warmup: int, max_ticks: int) -> dict:
             "frame_bytes": frame_bytes, "bytes_per_tick": growth / second if second else 0.0,
             "gc_collections": loop.gc_collections - gc_before, "gc_enabled": gc.isenabled(),
             "frames": loop.frames, "events": events, "top": top}
+
+
+def _snapshot() -> tracemalloc.Snapshot:
+    """A snapshot, filtered only at the end (filtering a reader's many traces takes long enough
+    to trip the MCU's command watchdog between two runs), its objects frozen so that they do not
+    count towards the loop's GC safe point (they are the probe's, not the loop's)."""
+    snap = tracemalloc.take_snapshot()
+    gc.freeze()
+    return snap
 
 
 TRACE_FRAMES = 16          # deep enough that a reader thread's allocation shows its own frame

@@ -1,4 +1,4 @@
-"""The steady-state tick allocates nothing: ≥ 10,000 ticks of the real loop (replay camera at
+"""The steady-state tick allocates nothing: ≥ 10,000 ticks of the real loop (1,800 with the recorder on; replay camera at
 500 fps, host MCU build on a pty) under tracemalloc, through `python -m bench.alloc_probe` (a command, not an import)."""
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from tests.support import REPO, write_config
 from tests.synth_frames import make_frames
 
 MEASURED = 10_000
+MEASURED_RECORDING = 1_800     # its traced warm-up (900) fills the snapshot tap (141 at 500 Hz)
 WARMUP = 1_500
 
 
@@ -27,7 +28,11 @@ def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path, recordi
                            link={"baud": 1000000, "link_timeout_ms": 2000},
                            loop={"rate_hz": 500.0, "status_period_s": 1.0},
                            record={"enabled": recording, "frame_fps": 10.0})
-        total = WARMUP + 2000 + MEASURED                 # warm-up, traced warm-up, measured
+        # With the recorder, tracemalloc traces its threads too (a snapshot's JSON then takes
+        # ~1 ms of GIL instead of ~40 us), so the loop runs ~5x slower: fewer measured ticks,
+        # still far more than one leaked object per tick needs to show (50 kB > the bound)
+        measured = MEASURED_RECORDING if recording else MEASURED
+        total = WARMUP + min(2000, measured // 2) + measured   # warm-up, traced warm-up, measured
         r = subprocess.run([sys.executable, "-m", "bench.alloc_probe", "--config", str(cfg),
                             "--max-ticks", str(total), "--warmup", str(WARMUP)],
                            cwd=REPO, capture_output=True, text=True, timeout=220)
@@ -35,14 +40,18 @@ def test_ten_thousand_ticks_allocate_nothing_and_never_collect(tmp_path, recordi
     rep = json.loads(r.stdout.strip().splitlines()[-1])["alloc"]
     assert rep["warm"] and rep["state"] == "FOLLOWING", rep
     assert rep["recording"] is recording          # the recorder's threads ran beside the tick
-    assert rep["ticks"] >= MEASURED
-    assert rep["frames"] >= MEASURED // 2                 # the ticks really ran the vision
+    assert rep["ticks"] >= measured
+    assert rep["frames"] >= measured // 2                 # the ticks really ran the vision
     # Python ints held in records are replaced every tick, so live-memory accounting has a few
     # dozen bytes of phase noise (typically 300-600 B here); an event in the window (a stall on this
     # shared machine) adds one-time formatting caches. One leaked object per tick would be
-    # >= 280,000 B: the bound sits far below that.
+    # >= 280,000 B: the bound sits far below that. With the recorder, the snapshot tap's 141
+    # records hold another 141 ticks' ints alive, and which of them are distinct objects varies;
+    # one leaked object per tick would still be >= 57,000 B net, 28,800 B growth.
+    noise = 8 if recording else 1
     net = rep["net_bytes"] - rep["pool_bytes"]
-    assert net <= (2048 if rep["events"] == 0 else 8192), rep
-    assert abs(rep["growth_bytes"]) <= 1024, rep        # second half: no growth beyond phase noise
-    assert rep["peak_bytes"] - rep["pool_bytes"] < rep["frame_bytes"] // 4, rep   # no frame copy
+    assert net <= (2048 if rep["events"] == 0 else 8192) * noise, json.dumps(rep)
+    assert abs(rep["growth_bytes"]) <= 1024 * noise, json.dumps(rep)   # second half: only noise
+    if not recording:          # (the recorder's threads' buffers count into the peak: not the tick's)
+        assert rep["peak_bytes"] - rep["pool_bytes"] < rep["frame_bytes"] // 4, rep   # no frame copy
     assert rep["gc_collections"] == 0 and rep["gc_enabled"] is False, rep

@@ -36,23 +36,27 @@ from firmware.snapshot import VehicleSnapshot
 log = logging.getLogger("ains")
 
 POLL_S = 0.02                # the collector's period; the taps hold more than a second
+YIELD_S = 0.0002             # the pause after every item (both threads): ~2000 items/s at most
 STOP_TIMEOUT_S = 10.0        # stop(): how long to wait for the writer to finish the file
-TAP_SLACK_S = 1.0            # how far the collector may fall behind before a tap overwrites
+TAP_SLACK_S = 1.0            # how far the collector may fall behind before the frame tap overwrites
+SNAPSHOT_SLACK_S = 0.25      # ...and the snapshot tap (it reads every POLL_S; its records hold ints
+                             # alive, so a bigger ring only adds memory noise to the alloc probe)
 _EVENT_STATES = (VS.FAULT, VS.LINE_LOST)
 _LOG_LEVEL = {VS.FAULT: 4, VS.LINE_LOST: 3}
 
 
 def _yield() -> None:
-    """Let the loop's thread have the GIL now if it waits for it: our work comes in small items,
-    so the loop waits at most one item (not the interpreter's 5 ms switch interval)."""
-    time.sleep(0)
+    """Let the loop's thread have the GIL if it waits for it: our work comes in small items, and
+    between two we sleep (a bare release would be taken back before the woken loop thread runs,
+    and it would wait the interpreter's 5 ms switch interval per acquisition while we are busy)."""
+    time.sleep(YIELD_S)
 
 
 def tap_slots(cfg) -> tuple[int, int]:
     """(frame slots, snapshot slots) the recorder needs in the taps: the event window plus slack."""
     r = cfg.record
     frames = int(cfg.camera.fps * (r.event_window_s + TAP_SLACK_S)) + 4
-    ticks = int(cfg.control_rate_hz * TAP_SLACK_S) + 16
+    ticks = max(32, int(cfg.control_rate_hz * SNAPSHOT_SLACK_S) + 16)
     return frames, ticks
 
 
@@ -101,6 +105,7 @@ class Recorder:
         self._events: deque[int] = deque()
         self._state = -1
         self._build = ""
+        self._static_meta: dict = {}
         fmt = self.r.frame_format
         self._ext, self._params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, self.r.jpeg_quality]) \
             if fmt == "jpeg" else (".png", [cv2.IMWRITE_PNG_COMPRESSION, 1])
@@ -117,6 +122,7 @@ class Recorder:
             raise RecordError(f"[record] directory: cannot create {self.directory}: "
                               f"{exc.strerror}") from exc
         self._build = build_id()
+        self._static_meta = self._meta()              # once, before the loop runs: ~2 ms of GIL
         self._writer.start()
         self._collector.start()
         return self
@@ -269,7 +275,8 @@ class Recorder:
         self.counts = Counts()
         self._offset_ns = time.time_ns() - s.t_ns
         self._next_rate_ns = -1
-        self._put(("open", self._offset_ns, self._meta()), control=True)
+        meta = {**self._static_meta, "clock_offset_ns": str(self._offset_ns)}
+        self._put(("open", self._offset_ns, meta), control=True)
 
     def _close(self) -> None:
         self._open = False
@@ -286,7 +293,7 @@ class Recorder:
                 files.append([src, Path(src).read_text()])
             except OSError:
                 files.append([src, ""])
-        return {"build": self._build, "clock": cfg.loop.clock, "clock_offset_ns": str(self._offset_ns),
+        return {"build": self._build, "clock": cfg.loop.clock,
                 "control_rate_hz": repr(cfg.control_rate_hz), "camera_fps": str(cfg.camera.fps),
                 "frame_fps": repr(self.r.frame_fps), "frame_format": self.r.frame_format,
                 "event_window_s": repr(self.r.event_window_s),
