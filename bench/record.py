@@ -5,8 +5,8 @@ on a pty, as bench/gcs.py runs it), `[record]` at its defaults (every tick's sna
 or `enabled = false`. Figures: loop jitter p99, tick CPU p50 and tick wall p99 with and without, the
 recorder's two threads' CPU, bytes per minute of recording, and what was dropped (0 expected here).
 The replay camera's synthetic frames (tests/synth_frames.py) compress better than a real floor's,
-so bytes per minute is a lower bound for a real camera; tests/test_record_hil.py's simulator frames
-are nearer (about 40 KB per JPEG frame).
+so bytes per minute is a lower bound for a real camera (the simulator's floor: about 7 MB per
+minute at the defaults, docs/recording.md).
 """
 from __future__ import annotations
 
