@@ -19,7 +19,7 @@ import tracemalloc
 
 from firmware import protocol as P
 from firmware import vehicle_state as VS
-from firmware.__main__ import StartError, build_vehicle, release
+from firmware.__main__ import StartError, build_vehicle, release, start_readers
 from firmware.config import ConfigError, load_config
 from firmware.logs import setup_logging
 
@@ -48,26 +48,29 @@ def alloc_check(loop, warmup: int, max_ticks: int, other_threads: tuple[str, ...
     gc_before = loop.gc_collections
     frame_bytes = loop.frame.nbytes
     fnmatch.fnmatch(tracemalloc.__file__, tracemalloc.__file__)   # compile the filter's regex
-    tracemalloc.start(4)                                         # before tracing: not ours
-    ignore = [tracemalloc.Filter(False, tracemalloc.__file__)] + [
+    tracemalloc.start(TRACE_FRAMES)                              # before tracing: not ours
+    ignore = [tracemalloc.Filter(False, tracemalloc.__file__),
+              # the recorder's threads allocate (JSON, JPEG, MCAP) by design, beside the tick
+              tracemalloc.Filter(False, READER_FILES, all_frames=True)] + [
         tracemalloc.Filter(False, pattern, all_frames=True) for pattern in other_threads]
     tracemalloc.take_snapshot().filter_traces(ignore)            # warms isinstance caches: not ours
     loop.run(traced_warmup)
     events0 = loop.p.events.head
     ticks0 = loop.scheduler.ticks
-    snap0 = tracemalloc.take_snapshot().filter_traces(ignore)
+    snap0 = _snapshot()
     base, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
     loop.run(half)
     _, peak1 = tracemalloc.get_traced_memory()         # before a snapshot adds its own memory
-    snap_mid = tracemalloc.take_snapshot().filter_traces(ignore)
+    snap_mid = _snapshot()
     ticks_mid = loop.scheduler.ticks
     base_mid, _ = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
     loop.run(measured - half)
     _, peak2 = tracemalloc.get_traced_memory()
-    snap1 = tracemalloc.take_snapshot().filter_traces(ignore)
+    snap1 = _snapshot()
     tracemalloc.stop()
+    snap0, snap_mid, snap1 = (s.filter_traces(ignore) for s in (snap0, snap_mid, snap1))
     ran = loop.scheduler.ticks - ticks0
     second = loop.scheduler.ticks - ticks_mid
     events = loop.p.events.head - events0
@@ -86,6 +89,19 @@ def alloc_check(loop, warmup: int, max_ticks: int, other_threads: tuple[str, ...
             "frame_bytes": frame_bytes, "bytes_per_tick": growth / second if second else 0.0,
             "gc_collections": loop.gc_collections - gc_before, "gc_enabled": gc.isenabled(),
             "frames": loop.frames, "events": events, "top": top}
+
+
+def _snapshot() -> tracemalloc.Snapshot:
+    """A snapshot, filtered only at the end (filtering a reader's many traces takes long enough
+    to trip the MCU's command watchdog between two runs), its objects frozen so that they do not
+    count towards the loop's GC safe point (they are the probe's, not the loop's)."""
+    snap = tracemalloc.take_snapshot()
+    gc.freeze()
+    return snap
+
+
+TRACE_FRAMES = 16          # deep enough that a reader thread's allocation shows its own frame
+READER_FILES = "*/firmware/record/*"
 
 
 def _in_decoder_pool(traceback) -> bool:
@@ -112,10 +128,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, StartError) as exc:
         print(f"alloc_probe: {exc}", file=sys.stderr)
         return 1
+    recorder = start_readers(loop.cfg, loop)         # as `python -m firmware` runs (if enabled)
     try:
-        print(json.dumps({"alloc": alloc_check(loop, args.warmup, args.max_ticks)}), flush=True)
+        rep = alloc_check(loop, args.warmup, args.max_ticks)
+        rep["recording"] = recorder is not None
+        print(json.dumps({"alloc": rep}), flush=True)
     finally:
         release(loop, "max ticks")
+        if recorder is not None:
+            recorder.stop()
     return 0
 
 

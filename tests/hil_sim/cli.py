@@ -28,6 +28,7 @@ from tests.hil_sim.course import CourseError, load_course
 from tests.hil_sim.direct import CONTROLLERS, course_config, run_direct
 from tests.hil_sim.faults import FaultSpecError, parse_faults
 from tests.hil_sim.floor import floor_fields, floor_text
+from tests.hil_sim.record import RecordingError
 
 DEFAULT_SPEED = 2.0
 BUILD = Path("build/sim")
@@ -56,6 +57,11 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--console", nargs="?", type=int, const=8080, default=None, metavar="PORT",
                    help="serve the browser console on 127.0.0.1:PORT (default 8080) and drive from "
                         "it: realtime clock, disarmed until armed from the page (docs/console.md)")
+    p.add_argument("--record", default=None, metavar="F.mcap",
+                   help="the vehicle program records the run into F, with the simulator's ground "
+                        "truth as extra channels (docs/recording.md)")
+    p.add_argument("--camera-replay", default=None, metavar="F.mcap",
+                   help="a recording's frames as the camera (open loop)")
     p.add_argument("--vehicle", choices=("auto", "process", "inproc", "direct"), default="auto",
                    help="where the vehicle computer runs (see docs/hil.md); default auto")
     p.add_argument("--config", default=None, help="vehicle config file laid over firmware/config.toml")
@@ -175,7 +181,8 @@ def pick_vehicle(vehicle: str, controller: str) -> str:
 def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = "auto", mcu: str = "host",
              clock: str = "lockstep", link: str = "uart", gcs: str | None = None, seed: int = 1,
              progress=None, workdir: Path | None = None, wait_arm: bool = False,
-             vehicle_tables: dict | None = None) -> tuple[dict, object]:
+             vehicle_tables: dict | None = None, record: str | None = None,
+             camera_replay: str | None = None) -> tuple[dict, object]:
     """One run by whichever path `vehicle` names; returns (report, world). `vehicle_tables`: more
     overlay tables for the vehicle program (process mode), e.g. the console's."""
     if wait_arm and not (gcs or vehicle_tables):
@@ -194,6 +201,9 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
     if gcs and mode != "process":
         raise UsageError(f"--gcs: the ground-station link is part of the vehicle program, which this "
                          f"run does not start (vehicle {mode}; use --vehicle process, --mcu host)")
+    if (record or camera_replay) and (mode != "process" or mcu != "host"):
+        raise UsageError(f"--record/--camera-replay: need the vehicle program with the host MCU "
+                         f"(this run: vehicle {mode}, MCU {mcu}; use --vehicle process --mcu host)")
     t0 = time.monotonic()
     if mode == "direct":
         rep, world = run_direct(course, cfg, controller, faults, seed=seed, progress=progress)
@@ -210,7 +220,11 @@ def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = 
                              "simulator yet (have host, qemu)")
         rep, world = run_hil(course, cfg, controller, faults, mode=mode, gcs=gcs, seed=seed,
                              progress=progress, workdir=workdir, link=link, clock=clock,
-                             wait_arm=wait_arm, vehicle_tables=vehicle_tables)
+                             wait_arm=wait_arm, vehicle_tables=vehicle_tables, record=record,
+                             camera_replay=camera_replay)
+    if record:
+        from tests.hil_sim.record import add_ground_truth
+        rep["record_truth_samples"] = add_ground_truth(record, world)
     rep["wall_s"] = round(time.monotonic() - t0, 3)
     rep.update(floor_fields(world.recorder.course, cfg.drive, world.vehicle.plant.grip_m_s2, rep,
                             stops=world.delivery.stops()))
@@ -428,7 +442,7 @@ class LoopProcess:
 
     def __init__(self, cfg, controller: str, port: Path, workdir: Path, world, gcs: str | None,
                  link: str = "uart", realtime: bool = False, wait_arm: bool = False,
-                 vehicle_tables: dict | None = None) -> None:
+                 vehicle_tables: dict | None = None, record: str | None = None) -> None:
         import os
         from firmware.hal.sim_shm import SimBridge
         self.world = world
@@ -437,7 +451,7 @@ class LoopProcess:
         self.bridge = SimBridge.create(self.shm_path, cfg.camera.width, cfg.camera.height)
         try:
             self._start(cfg, controller, port, workdir, gcs, link, realtime, wait_arm,
-                        vehicle_tables)
+                        vehicle_tables, record)
         except BaseException:        # a failed start, or a signal while it waits: the block goes too
             self.bridge.close()
             if getattr(self, "proc", None) is not None and self.proc.poll() is None:
@@ -446,7 +460,7 @@ class LoopProcess:
             raise
 
     def _start(self, cfg, controller, port, workdir, gcs, link, realtime, wait_arm,
-               vehicle_tables) -> None:
+               vehicle_tables, record) -> None:
         """Write the overlay, start the vehicle program and wait until it attached to the bridge."""
         import subprocess
         world = self.world
@@ -461,6 +475,9 @@ class LoopProcess:
                                "speed_m_s": cfg.loop.speed_m_s})
         if gcs:
             tables["gcs"] = {"enabled": True, "url": gcs}
+        if cfg.record.enabled:
+            from tests.hil_sim.record import record_keys
+            tables["record"] = record_keys(record)
         for name, keys in (vehicle_tables or {}).items():
             tables.setdefault(name, {}).update(keys)
         self.overlay = workdir / "vehicle_overlay.toml"
@@ -614,7 +631,8 @@ def link_keys(link: str, port) -> dict:
 def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = None, seed: int = 1,
             progress=None, workdir: Path | None = None, link: str = "uart",
             clock: str = "lockstep", wait_arm: bool = False,
-            vehicle_tables: dict | None = None) -> tuple[dict, object]:
+            vehicle_tables: dict | None = None, record: str | None = None,
+            camera_replay: str | None = None) -> tuple[dict, object]:
     """Drive the course with the real MCU host build; `mode` = process | inproc.
 
     lockstep: the world owns time (above). realtime: the MCU runs its own 1 kHz clock, the vehicle
@@ -637,6 +655,9 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
         workdir = Path(tmp.name)
     world = World(course, cfg, faults, seed=seed, camera=controller != "ir")
     world.interactive = wait_arm
+    if camera_replay:
+        from tests.hil_sim.record import RecordedCamera
+        world.renderer = RecordedCamera(camera_replay, world, cfg.camera)
     realtime = clock == "realtime"
     mcu = HostMcu(workdir, clock=clock, drive=cfg.drive.type, can=link == "can")
     proxy = computer = None
@@ -647,7 +668,7 @@ def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = N
         if mode == "process":
             computer = LoopProcess(cfg, controller, proxy.path, workdir, world, gcs, link=link,
                                    realtime=realtime, wait_arm=wait_arm,
-                                   vehicle_tables=vehicle_tables)
+                                   vehicle_tables=vehicle_tables, record=record)
         else:
             computer = InprocComputer(cfg, controller, proxy.path, world, link=link)
         battery = world.vehicle.plant.battery_mv
@@ -746,8 +767,9 @@ def cmd_run(argv: list[str]) -> int:
     try:
         rep, world = run_once(course, cfg, args.controller, args.speed, faults, vehicle=args.vehicle,
                               mcu=args.mcu, clock=args.clock, link=args.link, gcs=args.gcs, seed=args.seed,
-                              progress=prog, wait_arm=wait_arm, vehicle_tables=tables)
-    except UsageError as exc:
+                              progress=prog, wait_arm=wait_arm, vehicle_tables=tables,
+                              record=args.record, camera_replay=args.camera_replay)
+    except (UsageError, RecordingError) as exc:
         prog.done()
         print(f"hil_sim run: {exc}", file=sys.stderr)
         return 2
@@ -765,6 +787,8 @@ def cmd_run(argv: list[str]) -> int:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(rep, indent=2, sort_keys=True) + "\n")
         print(f"  report {args.report}")
+    if args.record:
+        print(f"  recording {args.record} (python -m firmware.replay {args.record})")
     if args.plot:
         from tests.hil_sim.plot import write_plot
         write_plot(args.plot, course, world.recorder.series(), rep)
