@@ -44,7 +44,7 @@ class McuSession:
         self.clock = clock
         self.booted = False             # HELLO seen and [drive] sent since the link last came up
         self.version_ok = True          # False: the MCU speaks another protocol version
-        self.mcu_version = 0
+        self.mcu_version = 0            # the protocol version of the MCU's last HELLO (0: none yet)
         self.link_ok = False            # connected and telemetry fresh
         self._connected = True
         self._boot_retry_ns = 0
@@ -110,6 +110,7 @@ class McuSession:
             hello = link.wait_hello(cfg.link.hello_timeout_s)
             arg, build_id = E.pack_hello(hello)
             self.events.push(E.EV_HELLO, arg, now, value=build_id)
+            self.mcu_version = hello.protocol_version       # the snapshot shows what it speaks
             link.configure(cfg.drive, cfg.link.hello_timeout_s)
         except LinkError as exc:
             hello = link.hello
