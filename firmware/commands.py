@@ -15,6 +15,13 @@ from __future__ import annotations
 from collections import deque
 from typing import Any, Callable
 
+from firmware import vehicle_state as VS
+
+# The modes as a person or a ground station names them (the MAVLink custom-mode names, docs/gcs.md)
+# -> the state machine's; the console and the GCS link both use these.
+OPERATOR_MODES = {"FOLLOW_LINE": "follow", "HOLD": "hold", "MANUAL": "manual"}
+MODE_LABELS = {VS.MODES[mode]: name for name, mode in OPERATOR_MODES.items()}   # state machine mode -> name
+
 
 class Commands:
     """Requests to the vehicle program; thread-safe, never blocking."""

@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 from firmware import vehicle_state as VS
 from firmware.protocol import (ACK_NAMES, BOARD_NAMES, FAULT_NAMES, MCU_STATE_NAMES,
-                               PROTOCOL_VERSION, param_name)
+                               PROTOCOL_VERSION, fault_names, param_name)
 
 
 class EventRing:
@@ -70,13 +70,6 @@ class EventContext:
     mission: Any = None             # firmware.mission.MissionRunner or None (its step list)
 
 
-def mcu_fault_text(faults: int) -> str:
-    """MCU fault bits as the log and the status line spell them: names joined by '+', "none"."""
-    if not faults:
-        return "none"
-    return "+".join(n for b, n in sorted(FAULT_NAMES.items()) if faults & b) or hex(faults)
-
-
 def mcu_state_name(state: int) -> str:
     return MCU_STATE_NAMES.get(state, str(state))
 
@@ -108,7 +101,7 @@ def _state(a: int, mcu_version: float, text: str, ctx: EventContext) -> tuple[in
     line = "state %s -> %s (%s)" % (VS.STATE_NAMES[old], VS.STATE_NAMES[new], VS.WHY_NAMES[why])
     if new != VS.FAULT:
         return INFO, line
-    line += ": " + ", ".join(n for b, n in VS.CAUSE_NAMES.items() if causes & b)
+    line += ": " + ", ".join(VS.cause_names(causes))
     if causes & VS.CAUSE_VERSION:
         line += " (the MCU speaks protocol version %d, this program speaks %d: refusing to arm)" \
             % (int(mcu_version), PROTOCOL_VERSION)
@@ -125,7 +118,7 @@ def _hello(a: int, build_id: float, text: str, ctx: EventContext) -> tuple[int, 
 def _mcu_fault(a: int, v: float, text: str, ctx: EventContext) -> tuple[int, str]:
     fault, faults, state = a & 0xFFFF, a >> 16 & 0xFFFF, a >> 32 & 0xFF
     return ERROR, "mcu: fault %s raised (latched: %s), MCU state %s" % (
-        FAULT_NAMES.get(fault, hex(fault)), mcu_fault_text(faults), mcu_state_name(state))
+        FAULT_NAMES.get(fault, hex(fault)), fault_names(faults, "+", "none"), mcu_state_name(state))
 
 
 def _mcu_state(a: int, v: float, text: str, ctx: EventContext) -> tuple[int, str]:

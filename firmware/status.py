@@ -8,7 +8,8 @@ and bench/loop.py reads.
 from __future__ import annotations
 
 from firmware import vehicle_state as VS
-from firmware.events import mcu_fault_text, mcu_state_name
+from firmware.events import mcu_state_name
+from firmware.protocol import fault_names
 from firmware.scheduler import Histogram, Scheduler
 from firmware.snapshot import VehicleSnapshot
 
@@ -27,7 +28,7 @@ def status_line(snap: VehicleSnapshot, sched: Scheduler, dt_s: float, ticks0: in
                sched.jitter.percentile_ns(99) // 1000, sched.jitter.max_ns // 1000,
                sched.tick_cpu.percentile_ns(50) // 1000, 100.0 * found / frames if frames else 0.0,
                frames, sched.missed, over, mcu_state_name(snap.mcu_state),
-               mcu_fault_text(snap.mcu_faults), snap.out_a, snap.out_b, snap.tx_frames,
+               fault_names(snap.mcu_faults, "+", "none"), snap.out_a, snap.out_b, snap.tx_frames,
                snap.rx_frames, snap.rx_errors, snap.reconnects, snap.io_errors))
     return text if mission is None else text + " " + mission.status()
 

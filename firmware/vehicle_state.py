@@ -23,6 +23,7 @@ from firmware.config import LoopConfig
 BOOT, READY, ARMING, FOLLOWING, LINE_LOST, STOPPED, FAULT, MANUAL = range(8)
 STATE_NAMES = ("BOOT", "READY", "ARMING", "FOLLOWING", "LINE_LOST", "STOPPED", "FAULT", "MANUAL")
 ARMED_STATES = (FOLLOWING, LINE_LOST, STOPPED, MANUAL)
+ARM_ACCEPTED = (READY, ARMING) + ARMED_STATES    # where an arm request is accepted (a no-op once arming)
 
 CAUSE_CAMERA = 1
 CAUSE_LINK = 2
@@ -30,6 +31,12 @@ CAUSE_MCU = 4
 CAUSE_VERSION = 8
 CAUSE_NAMES = {CAUSE_CAMERA: "camera", CAUSE_LINK: "link", CAUSE_MCU: "mcu fault",
                CAUSE_VERSION: "protocol version"}
+
+
+def cause_names(causes: int) -> tuple[str, ...]:
+    """The fault causes set in `causes`, by name (allocates: for readers and the log task)."""
+    return tuple(name for bit, name in CAUSE_NAMES.items() if causes & bit)
+
 
 ACT_ARM = 1
 ACT_DISARM = 2

@@ -20,9 +20,10 @@ from pathlib import Path
 from aiohttp import WSMsgType, web
 
 from firmware import vehicle_state as VS
+from firmware.commands import OPERATOR_MODES
 from firmware.console import auth
 from firmware.console.errors import ConsoleError
-from firmware.console.telemetry import PAGE_MODES, TelemetryView
+from firmware.console.telemetry import TelemetryView
 from firmware.console.tune import TUNABLE, sample_range, tune_values
 from firmware.console.view import MASK, PICTURE, LiveView, lower_priority
 from firmware.snapshot import VehicleSnapshot
@@ -261,10 +262,10 @@ class ConsoleServer:
             c.disarm()
             return True, ""
         if cmd == "arm":
-            if snap.state == VS.READY or snap.state == VS.ARMING or snap.state in VS.ARMED_STATES:
+            if snap.state in VS.ARM_ACCEPTED:
                 c.arm()
                 return True, ""
-            why = ", ".join(n for b, n in VS.CAUSE_NAMES.items() if snap.causes & b)
+            why = ", ".join(VS.cause_names(snap.causes))
             return False, f"cannot arm in {VS.STATE_NAMES[snap.state]}" + (f" ({why})" if why else "")
         if cmd == "disarm":
             c.disarm()
@@ -273,9 +274,9 @@ class ConsoleServer:
             c.clear()
             return True, ""
         if cmd == "mode":
-            name = PAGE_MODES.get(str(m.get("mode")))
+            name = OPERATOR_MODES.get(str(m.get("mode")))
             if name is None:
-                return False, f"console: no mode {m.get('mode')!r} (have {', '.join(PAGE_MODES)})"
+                return False, f"console: no mode {m.get('mode')!r} (have {', '.join(OPERATOR_MODES)})"
             if name == "manual":
                 c.manual(0.0, 0.0, time.monotonic_ns())
             c.mode(name)

@@ -2,10 +2,8 @@
 from __future__ import annotations
 
 from firmware import vehicle_state as VS
+from firmware.commands import MODE_LABELS
 from firmware.snapshot import VehicleSnapshot
-
-MODE_NAMES = {VS.MODE_FOLLOW: "FOLLOW_LINE", VS.MODE_HOLD: "HOLD", VS.MODE_MANUAL: "MANUAL"}
-PAGE_MODES = {"FOLLOW_LINE": "follow", "HOLD": "hold", "MANUAL": "manual"}
 
 
 def _f(x: float, nd: int = 3) -> float | None:
@@ -31,14 +29,14 @@ class TelemetryView:
             self._prev = (s.t_ns, s.ticks)
         rate = self._rate
         state = VS.STATE_NAMES[s.state]
-        why = [n for b, n in VS.CAUSE_NAMES.items() if s.causes & b]
+        why = list(VS.cause_names(s.causes))
         if s.state == VS.LINE_LOST:
             why.append("line lost")
         age = (now_ns - s.telemetry_ns) / 1e6 if s.telemetry_ns else None
         return {
             "type": "telemetry", "t": round(now_ns / 1e9, 3), "t_snap": round(s.t_ns / 1e9, 4),
             "seq": s.seq,
-            "state": state, "why": why, "armed": bool(s.armed), "mode": MODE_NAMES.get(s.mode, "?"),
+            "state": state, "why": why, "armed": bool(s.armed), "mode": MODE_LABELS.get(s.mode, "?"),
             "found": bool(s.found), "angle_deg": _f(s.angle_deg, 1),
             "speed_set": round(s.speed_mm_s / 1000.0, 3),
             "speed": round((s.wheel_left_mm_s + s.wheel_right_mm_s) / 2000.0, 3),

@@ -10,6 +10,7 @@ import logging
 from typing import Any, Mapping
 
 from firmware import vehicle_state as VS
+from firmware.commands import MODE_LABELS, OPERATOR_MODES
 from firmware.config import Config
 from firmware.snapshot import VehicleSnapshot
 
@@ -17,8 +18,6 @@ from .port import GcsView
 
 log = logging.getLogger("firmware.gcs")
 
-LOOP_MODES = {"FOLLOW_LINE": "follow", "HOLD": "hold", "MANUAL": "manual"}
-MODE_NAMES = {VS.MODES[loop]: mav for mav, loop in LOOP_MODES.items()}   # state machine mode -> name
 RATIO_MIN_FRAMES = 10                                     # line-found ratio over at least this many
 
 
@@ -56,14 +55,14 @@ class LoopPort:
             self._f0, self._g0 = s.frames, s.found_frames
         causes = s.causes
         return GcsView(
-            state=VS.STATE_NAMES[s.state], armed=bool(s.armed), mode=MODE_NAMES[s.mode],
+            state=VS.STATE_NAMES[s.state], armed=bool(s.armed), mode=MODE_LABELS[s.mode],
             battery_mv=s.battery_mv, line_angle_deg=float(s.ctl_angle_deg),
             steering_deg=float(s.ctl_steering_deg), curvature=s.curv_per_km / 1000.0,
             speed_m_s=s.speed_mm_s / 1000.0, line_found_ratio=self._ratio,
             loop_jitter_us=s.jitter_p99_ns / 1000.0,
             camera_ok=not causes & VS.CAUSE_CAMERA, link_ok=not causes & VS.CAUSE_LINK,
             mcu_ok=not causes & (VS.CAUSE_MCU | VS.CAUSE_VERSION) and not s.mcu_faults,
-            faults=tuple(name for bit, name in VS.CAUSE_NAMES.items() if causes & bit),
+            faults=VS.cause_names(causes),
             mcu_state=s.mcu_state, mcu_faults=s.mcu_faults, mcu_crc_errors=s.mcu_crc_errors,
             mcu_length_errors=s.mcu_length_errors, mcu_unknown_types=s.mcu_unknown_types,
             mcu_stale_seq=s.mcu_stale_seq, mcu_watchdog_trips=s.mcu_watchdog_trips,
@@ -71,24 +70,23 @@ class LoopPort:
 
     def _why_not(self, s: VehicleSnapshot) -> str:
         if s.state == VS.FAULT:
-            return "FAULT: " + ", ".join(n for b, n in VS.CAUSE_NAMES.items() if s.causes & b)
+            return "FAULT: " + ", ".join(VS.cause_names(s.causes))
         return f"state {VS.STATE_NAMES[s.state]}, arming needs READY"
 
     def request_arm(self) -> tuple[bool, str]:
         s = self._read()
-        if s.state == VS.READY:
+        if s.state not in VS.ARM_ACCEPTED:
+            return False, self._why_not(s)
+        if s.state == VS.READY:                      # already arming or armed: nothing to do
             self._commands.arm()
-            return True, ""
-        if s.state == VS.ARMING or s.state in VS.ARMED_STATES:
-            return True, ""                          # already arming or armed: nothing to do
-        return False, self._why_not(s)
+        return True, ""
 
     def request_disarm(self) -> tuple[bool, str]:
         self._commands.disarm()
         return True, ""
 
     def request_mode(self, mode: str) -> tuple[bool, str]:
-        name = LOOP_MODES.get(mode)
+        name = OPERATOR_MODES.get(mode)
         if name is None:
             return False, f"no {mode} mode in this vehicle program"
         self._commands.mode(name)

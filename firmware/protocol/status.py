@@ -38,10 +38,11 @@ BOARD_NETDUINOPLUS2 = 2
 BOARD_NAMES = {0: "host", 1: "stm32f405", 2: "netduinoplus2"}
 
 
-def fault_names(bits: int) -> str:
-    """'COMMAND_TIMEOUT|ESTOP' for a fault bit set ('-' when none)."""
+def fault_names(bits: int, sep: str = "|", none: str = "-") -> str:
+    """'COMMAND_TIMEOUT|ESTOP' for a fault bit set (`none` when zero); unknown bits kept in hex.
+    The vehicle program's log and status line spell it `fault_names(bits, "+", "none")`."""
     names = [name for bit, name in FAULT_NAMES.items() if bits & bit]
     rest = bits & ~sum(FAULT_NAMES)
     if rest:
         names.append("0x%04x" % rest)
-    return "|".join(names) or "-"
+    return sep.join(names) or none

@@ -205,7 +205,7 @@ class Recorder:
             return
         why = VS.STATE_NAMES[new]
         if s.causes:
-            why += " (" + ", ".join(n for bit, n in VS.CAUSE_NAMES.items() if s.causes & bit) + ")"
+            why += " (" + ", ".join(VS.cause_names(s.causes)) + ")"
         msg = {"timestamp": schemas.stamp(s.t_ns + self._offset_ns), "level": _LOG_LEVEL.get(new, 2),
                "message": "state %s -> %s" % (VS.STATE_NAMES[old], why), "name": "ains",
                "file": "", "line": 0}
