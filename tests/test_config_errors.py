@@ -40,6 +40,8 @@ CASES = {
     "fps_too_slow_for_watchdog": ("[camera]\nfps = 3\n", "[camera] fps", "command_timeout_ms"),
     "timeout_too_short_for_rate": ("[drive]\ncommand_timeout_ms = 50\n[loop]\nrate_hz = 0.0\n",
                                    "[drive] command_timeout_ms", "control period"),
+    "grip_frac_above_the_grip": ("[control]\ngrip_frac = 1.2\n", "[control] grip_frac", "out of range"),
+    "grip_not_a_number": ("[control]\ngrip_m_s2 = \"sticky\"\n", "[control] grip_m_s2", "number"),
     "telemetry_too_slow": ("[drive]\ntelemetry_hz = 2\n", "[drive] telemetry_hz", "link_timeout_ms"),
 }
 

@@ -11,7 +11,7 @@ from tests.hil_sim.course import parse_course
 from tests.hil_sim.render import Renderer
 
 CFG = replace(load_config(), "loop", speed_m_s=2.0)
-CAMERA_CONTROLLERS = ("ains", "paper", "regions", "donkey")
+CAMERA_CONTROLLERS = ("ains", "grip", "paper", "regions", "donkey")
 
 
 def course(segments):

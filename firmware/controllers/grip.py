@@ -17,14 +17,12 @@ What `grip` adds is the speed (`[control] grip_*`):
    brake for a curve that comes into view: this, not the MCU's clamp, sets the speed on straights
    when the view is short (docs/controllers.md has the figures).
 3. The command: the plan's speed where it takes effect, `grip_delay_s` of travel after the exposure
-   (capture latency, processing, the wheels' lag, the wait for the next frame), at the speed a model
+   (capture latency, processing, the wheels' lag), at the speed a model
    of the MCU's ramp gives.
 """
 from __future__ import annotations
 
 import math
-
-import numpy as np
 
 from firmware.controllers.ains import AinsController
 from firmware.controllers.speed_plan import SpeedPlan
@@ -74,7 +72,9 @@ class GripController(AinsController):
         super().__init__(cfg)
         c, d = cfg.control, cfg.drive
         n = cfg.vision.bands
-        self._xs, self._ys, self._rs = np.zeros(n), np.zeros(n), np.zeros(n)
+        # Plain lists: a handful of scalars, read and written one at a time (numpy's per-element
+        # access would cost more than the arithmetic).
+        self._xs, self._ys, self._rs = [0.0] * n, [0.0] * n, [0.0] * n
         self._top = min(cfg.loop.speed_m_s, d.max_speed_m_s)
         self.plan = SpeedPlan(self._top)
         self._lat = c.grip_frac * c.grip_m_s2
@@ -107,7 +107,7 @@ class GripController(AinsController):
         pts, xs, ys, rs = self._pts, self._xs, self._ys, self._rs
         m = 0
         for i in range(pts.shape[0]):
-            x, y = pts[i, 0], pts[i, 1]
+            x, y = float(pts[i, 0]), float(pts[i, 1])
             if x != x:
                 continue
             r = math.hypot(x, y)

@@ -5,7 +5,7 @@ that holds from the station to the next: sqrt(lateral acceleration / curvature) 
 curve, and at the far end of the view the speed for the tightest curve that may lie unseen beyond it.
 The fastest profile under those caps is the classic pair of passes: backward from the far end (brake
 at `decel` in time for every cap), forward from the speed now (accelerate at `accel`). The command is
-the profile where it takes effect. Scalar loops over preallocated arrays: nothing allocated per tick.
+the profile where it takes effect. Scalar loops over preallocated lists: nothing allocated per tick.
 
     plan.clear(); plan.add(0.0, k_near, a_lat); plan.add(0.40, k_far, a_lat); plan.limit(0.55, v_unseen)
     v_cmd = plan.speed_at(s_act, decel)
@@ -13,8 +13,6 @@ the profile where it takes effect. Scalar loops over preallocated arrays: nothin
 from __future__ import annotations
 
 import math
-
-import numpy as np
 
 MAX_STATIONS = 8
 MIN_CURVATURE = 1e-3            # 1/m: flatter than this is a straight (no cap)
@@ -25,9 +23,9 @@ class SpeedPlan:
     __slots__ = ("s", "cap2", "v2", "n", "top2")
 
     def __init__(self, top_m_s: float) -> None:
-        self.s = np.zeros(MAX_STATIONS)
-        self.cap2 = np.zeros(MAX_STATIONS)     # squared speed caps
-        self.v2 = np.zeros(MAX_STATIONS)       # the backward pass at each station (squared)
+        self.s = [0.0] * MAX_STATIONS           # plain lists: scalars read one at a time
+        self.cap2 = [0.0] * MAX_STATIONS        # squared speed caps
+        self.v2 = [0.0] * MAX_STATIONS          # the backward pass at each station (squared)
         self.n = 0
         self.top2 = top_m_s * top_m_s
 
