@@ -22,7 +22,6 @@ import numpy as np
 
 from firmware.camera_model import PIXEL_CENTRE, CameraModel
 from firmware.controllers import Controller
-from firmware.controllers.motion import arc_pose
 
 MIN_CURVATURE = 1e-3            # 1/m: below this the curve speed cap is "no cap"
 FIT_RANGE_M = 0.40              # line points this near are used to extrapolate to a short lookahead
@@ -67,7 +66,13 @@ class AinsController(Controller):
         # Predicted motion over the latency under the commands already given (an arc).
         v_now = self.speed_m_s
         k_now = self.curvature_1pm
-        px, py, cth, sth = arc_pose(v_now, k_now, self._lat_s)
+        dist = v_now * self._lat_s
+        dth = k_now * dist
+        if abs(dth) < 1e-6:
+            px, py = dist, 0.0
+        else:
+            px, py = math.sin(dth) / k_now, (1.0 - math.cos(dth)) / k_now
+        cth, sth = math.cos(dth), math.sin(dth)
         look = self._l0 + (self._lv + self._lq * v_now) * v_now
         prev_x = prev_y = prev_r = math.nan
         gx = gy = math.nan
