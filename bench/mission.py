@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 
 from firmware.config import load_config
-from tests.hil_sim.cli import run_once
+from tests.hil_sim.rig import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 from tests.hil_sim.mcu_runner import build

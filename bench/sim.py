@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 
 from firmware.config import load_config
-from tests.hil_sim.cli import run_once
+from tests.hil_sim.rig import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.direct import CONTROLLERS
 from tests.hil_sim.faults import parse_faults

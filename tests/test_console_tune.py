@@ -64,7 +64,7 @@ def test_tuning_values_list_every_profile_and_the_mount():
 
 
 def test_console_runs_need_the_vehicle_program():
-    from tests.hil_sim.cli import UsageError, run_once
+    from tests.hil_sim.rig import UsageError, run_once
     from tests.hil_sim.console import console_tables
     from tests.hil_sim.course import load_course
     from tests.hil_sim.faults import parse_faults

@@ -14,7 +14,7 @@ import threading
 import pytest
 
 from firmware.config import load_config
-from tests.hil_sim.cli import UsageError, loop_program_available, run_once
+from tests.hil_sim.rig import UsageError, loop_program_available, run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 from tests.hil_sim.mcu_runner import build

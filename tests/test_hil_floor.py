@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from firmware.config import load_config
-from tests.hil_sim import cli
+from tests.hil_sim import rig, summary
 from tests.hil_sim.course import parse_course
 from tests.hil_sim.faults import parse_faults
 from tests.hil_sim.floor import (Limits, curvature_steps, floor_fields, floor_text, floor_time_s,
@@ -75,12 +75,12 @@ def test_a_run_reports_its_floor_and_cannot_beat_it():
     """A direct (in-process) run on a 1.5 m straight at the top speed: the report carries the floor
     of the course it was measured on, and the vehicle, whose MCU ramps at the same limits, is slower."""
     course = _course("short", [{"straight": 1.5}])
-    rep, _ = cli.run_once(course, load_config(), "ains", 2.5, parse_faults(""), vehicle="direct")
+    rep, _ = rig.run_once(course, load_config(), "ains", 2.5, parse_faults(""), vehicle="direct")
     assert rep["completed"], rep["end_reason"]
     assert rep["floor_s"] == round(floor_time_s(course.segments, LIM), 3)
     assert rep["time_over_floor"] == pytest.approx(rep["time_s"] / rep["floor_s"], rel=1e-3)
     assert 1.0 < rep["time_over_floor"] < 2.0
-    assert floor_text(rep) in cli.summary(rep).splitlines()
+    assert floor_text(rep) in summary.summary(rep).splitlines()
 
 
 def test_report_fields_summary_and_compare_table():
@@ -98,7 +98,7 @@ def test_report_fields_summary_and_compare_table():
            "off_line_pct": 0.0, "time_s": rep["time_s"], "rms_cte_m": 0.003, "max_cte_m": 0.01,
            "line_lost_events": 0, "mean_speed_m_s": 1.6, "mode": "direct", "floor_s": rep["floor_s"],
            "time_over_floor": rep["time_over_floor"]}
-    table = cli.compare_table([row], "s+a", 2.5)
+    table = summary.compare_table([row], "s+a", 2.5)
     assert "time over the course's physical floor (3.21 s)" in table
     assert "| time / floor |" in table and "| 0:04.0 | 1.250 | 3.0 |" in table
 

@@ -6,7 +6,8 @@ from pathlib import Path
 import pytest
 
 from firmware.config import load_config
-from tests.hil_sim.cli import run_once, summary
+from tests.hil_sim.rig import run_once
+from tests.hil_sim.summary import summary
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 

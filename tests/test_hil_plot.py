@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from tests.hil_sim import cli
+from tests.hil_sim import summary
 from tests.hil_sim.branches import route_course
 from tests.hil_sim.course import load_course
 from tests.hil_sim.plot import build_figure, fault_marks, write_plot
@@ -47,17 +47,17 @@ def test_progress_uses_the_route_length_and_never_overflows() -> None:
     course = load_course(COURSES + "delivery.json")
     route = route_course(course, ["east", "north"])
     err = io.StringIO()
-    prog = cli.Progress("ains", True)
+    prog = summary.Progress("ains", True)
     prog.tty = False
     world = SimpleNamespace(course=course, t_s=7.0, vehicle=SimpleNamespace(speed=1.0),
                             recorder=SimpleNamespace(course=route, s=[6.4], cte=[0.001]))
-    real, cli.sys.stderr = cli.sys.stderr, err
+    real, summary.sys.stderr = summary.sys.stderr, err
     try:
         prog(world)
         world.recorder.s = [route.length_m + 0.3]      # past the end: the bar is full, not longer
         prog(world)
     finally:
-        cli.sys.stderr = real
+        summary.sys.stderr = real
     first, last = err.getvalue().splitlines()
     assert f"6.4/{route.length_m:.1f} m" in first and route.length_m > 6.4
     assert "/5.5 m" not in first
@@ -66,9 +66,9 @@ def test_progress_uses_the_route_length_and_never_overflows() -> None:
 
 
 def test_mcu_faults_are_printed_by_name() -> None:
-    assert cli.mcu_fault_text(0x0001) == "0x0001 COMMAND_TIMEOUT"
-    assert cli.mcu_fault_text(0, 0x0001) == "0x0000 (seen during the run: 0x0001 COMMAND_TIMEOUT)"
-    assert cli.mcu_fault_text(0) == "0x0000"
+    assert summary.mcu_fault_text(0x0001) == "0x0001 COMMAND_TIMEOUT"
+    assert summary.mcu_fault_text(0, 0x0001) == "0x0000 (seen during the run: 0x0001 COMMAND_TIMEOUT)"
+    assert summary.mcu_fault_text(0) == "0x0000"
 
 
 def test_each_injected_fault_is_marked_with_time_distance_and_kind() -> None:

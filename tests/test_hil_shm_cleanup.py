@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.hil_sim import cli
+from tests.hil_sim import loop_process
 from tests.hil_sim.course import load_course
 from tests.hil_sim.mcu_runner import build
 from tests.support import REPO, wait_until
@@ -86,5 +86,5 @@ def test_failed_vehicle_program_start_removes_the_shm_block(tmp_path, monkeypatc
     monkeypatch.setattr(sys, "executable", "/bin/false")
     before = _blocks(os.getpid())
     with pytest.raises(RuntimeError, match="exited"):
-        cli.LoopProcess(cfg, "ains", tmp_path / "no-link", tmp_path, world, None)
+        loop_process.LoopProcess(cfg, "ains", tmp_path / "no-link", tmp_path, world, None)
     assert _blocks(os.getpid()) == before

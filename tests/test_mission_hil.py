@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from firmware.config import load_config
-from tests.hil_sim.cli import run_once
+from tests.hil_sim.rig import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 

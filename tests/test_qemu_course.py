@@ -1,6 +1,6 @@
 """The full HIL run on the QEMU tier (`hil_sim run --mcu qemu`): the small course closed-loop with the
 STM32F405 firmware in QEMU (realtime in 4 ms slices paced by the firmware's hold, tests/hil_sim/
-realtime.py), its tracking beside the host tier's (lockstep) on the same course with the same
+paced.py), its tracking beside the host tier's (lockstep) on the same course with the same
 (default) configuration, and a link cut that the firmware's command watchdog ends. Thresholds are
 generous: QEMU timing is not deterministic."""
 from __future__ import annotations
@@ -9,7 +9,7 @@ import pytest
 
 from firmware import protocol as P
 from firmware.config import load_config
-from tests.hil_sim.cli import run_once
+from tests.hil_sim.rig import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 from tests.qemu_tier import qemu_tools  # noqa: F401  (autouse: skip or, in CI, fail without QEMU)

@@ -59,7 +59,7 @@ class Rig:
     def run_paced(self, mcu_seconds: float, until=None) -> bool:
         """Like run(), with the plant integrated in the MCU's own clock: each PLANT_IN grants the
         firmware SLICE_US more (hold_ms) and it holds there until the next one, as in the paced HIL
-        run (tests/hil_sim/realtime.py). However late this Python loop or QEMU runs on a busy host,
+        run (tests/hil_sim/paced.py). However late this Python loop or QEMU runs on a busy host,
         the wheel loop sees the same plant delay; free-running, a loaded CI host has been seen to
         push it into a limit cycle (medians 0–600 mm/s, model up to 1.6 m/s)."""
         mcu = self.mcu

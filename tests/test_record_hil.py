@@ -24,7 +24,7 @@ from mcap.stream_reader import StreamReader
 from firmware.config import load_config
 from firmware.record import schemas
 from firmware.record.read import Recording, decode_frame
-from tests.hil_sim.cli import run_once
+from tests.hil_sim.rig import run_once
 from tests.hil_sim.course import load_course
 from tests.hil_sim.faults import parse_faults
 from tests.hil_sim.record import TOPIC_POSE, TOPIC_TRUTH

@@ -178,6 +178,11 @@ class SimBridge:
     def tx_bytes_total(self) -> int:
         return int(self._h[W_TX_BYTES])
 
+    @property
+    def tick_done_seq(self) -> int:
+        """The last tick the loop finished (a non-blocking look, for a simulator that polls)."""
+        return int(self._h[W_TICK_DONE])
+
     # ---- loop side ---------------------------------------------------------------------------
 
     @classmethod

@@ -9,7 +9,7 @@ For tuning and fast tests. What the real parts do is approximated here:
   accel/decel) with a per-wheel speed PI on a 20 ms encoder window and the dead-band, or the Ackermann servo/ESC pulses, and the command watchdog with failsafe deceleration;
 - the link: setpoints lost per `--faults` (link cut, byte loss/corruption: a frame with any hit byte is
   dropped, as the CRC would).
-The full HIL run (`cli.py`) replaces these with the real loop process and the real MCU host build.
+The full HIL run (`rig.py`) replaces these with the real loop process and the real MCU host build.
 """
 from __future__ import annotations
 

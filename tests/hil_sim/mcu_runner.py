@@ -33,18 +33,14 @@ left behind. The MCU's stderr goes to `workdir/mcu_stderr.log` (`stderr_text()`)
 from __future__ import annotations
 
 import fcntl
-import os
-import selectors
-import signal
 import socket
 import struct
 import subprocess
 import threading
-import time
-import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Self
+
+from tests.hil_sim.mcu_process import McuError, McuProcess
 
 REPO = Path(__file__).resolve().parents[2]
 MCU_DIR = REPO / "mcu"
@@ -104,85 +100,6 @@ class PlantOut:
     time_us: int
 
 
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
-
-
-class McuError(RuntimeError):
-    """The MCU process did not start, or its plant port failed."""
-
-
-class McuProcess:
-    """The lifecycle every MCU runner shares: one process, its stderr log and its plant socket.
-
-    A runner's __init__ sets `proc`, `_sock`, `_returncode`, `_finalizer` (None) and `_stderr_path`;
-    its start() calls _spawn(), its stop() calls _end_process() and, after its own clean-up, _release().
-    """
-
-    proc: subprocess.Popen | None
-    _sock: socket.socket | None
-    _returncode: int | None
-    _stderr_path: Path
-
-    def _spawn(self, args: list[str], **popen) -> None:
-        """Start the process, stderr into the log, killed when the runner is garbage-collected."""
-        stderr = open(self._stderr_path, "wb")
-        try:
-            self.proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                         stderr=stderr, **popen)
-        finally:
-            stderr.close()
-        self._finalizer = weakref.finalize(self, _kill, self.proc)
-
-    def _end_process(self) -> None:
-        """SIGTERM, wait up to 5 s (then kill), keep the exit code; close the plant socket."""
-        assert self.proc is not None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._returncode = self.proc.returncode
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
-
-    def _release(self) -> int:
-        """Let go of the ended process (its stdout, the finalizer); return its exit code."""
-        assert self.proc is not None and self._returncode is not None
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-        if self._finalizer is not None:
-            self._finalizer.detach()
-        self.proc = None
-        return self._returncode
-
-    def _stopped_code(self) -> int:
-        """What stop() returns when there is no process (never started, or stopped before)."""
-        return 0 if self._returncode is None else self._returncode
-
-    def __enter__(self) -> Self:
-        if self.proc is None:
-            self.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def stderr_text(self) -> str:
-        try:
-            return self._stderr_path.read_text(errors="replace")
-        except OSError:
-            return ""
-
-
 class HostMcu(McuProcess):
     """One host-build MCU process with its UART pty and plant port (see the module docstring)."""
 
@@ -195,12 +112,11 @@ class HostMcu(McuProcess):
             raise ValueError("drive must be differential or ackermann, not %r" % drive)
         if clock == "lockstep" and not plant:
             raise ValueError("lockstep needs the plant port (it carries the clock)")
-        self.workdir = Path(workdir)
+        super().__init__(workdir, start_timeout)
         self.clock = clock
         self.drive = drive
         self.plant = plant
         self.binary = Path(binary) if binary else None
-        self.start_timeout = start_timeout
         self.step_timeout = step_timeout
         self.link_path = str(self.workdir / "mcu_uart")
         self.can = can
@@ -210,18 +126,12 @@ class HostMcu(McuProcess):
         self.can_slave: str | None = None
         self.uart_slave: str | None = None     # the pty slave the symlink points to
         self.plant_address: str | None = None
-        self.proc: subprocess.Popen | None = None
-        self._sock: socket.socket | None = None
         self._rxbuf = bytearray()
-        self._returncode: int | None = None
-        self._stderr_path = self.workdir / "mcu_stderr.log"
-        self._finalizer = None
 
-    # ---- lifecycle ------------------------------------------------------------------------
+    # ---- lifecycle hooks (mcu_process.McuProcess) -------------------------------------------
 
-    def start(self) -> "HostMcu":
+    def _command(self) -> tuple[list[str], dict]:
         binary = self.binary or build("host")
-        self.workdir.mkdir(parents=True, exist_ok=True)
         sock_path = str(self.workdir / "mcu_plant.sock")
         if not self.plant:
             plant_arg = "none"
@@ -233,47 +143,24 @@ class HostMcu(McuProcess):
                 "--clock", self.clock, "--drive", self.drive]
         if self.can:
             args += ["--can-slcan", "pty:" + self.can_path]
-        self._spawn(args)
-        try:
-            self._read_banner()
-            if self.plant:
-                self._connect_plant()
-        except BaseException:
-            self.stop()
-            raise
-        return self
+        return args, {}
 
-    def _read_banner(self) -> None:
-        """Wait for the `uart <path>` (and `plant <address>`) lines on the MCU's stdout."""
-        assert self.proc is not None and self.proc.stdout is not None
-        want_plant = self.plant
-        deadline = time.monotonic() + self.start_timeout
-        buf = b""
-        fd = self.proc.stdout.fileno()
-        with selectors.DefaultSelector() as sel:
-            sel.register(fd, selectors.EVENT_READ)
-            while (self.uart_slave is None or (want_plant and self.plant_address is None)
-                   or (self.can and self.can_slave is None)):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise McuError("no banner from the MCU within %.1f s; stderr: %s"
-                                   % (self.start_timeout, self.stderr_text()))
-                if not sel.select(left):
-                    continue
-                chunk = os.read(fd, 4096)
-                if not chunk:
-                    raise McuError("MCU exited at start (code %s); stderr: %s"
-                                   % (self.proc.wait(), self.stderr_text()))
-                buf += chunk
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    word, _, rest = line.decode().partition(" ")
-                    if word == "can":
-                        self.can_slave = rest
-                    elif word == "uart":
-                        self.uart_slave = rest
-                    elif word == "plant":
-                        self.plant_address = rest
+    def _ready(self) -> None:
+        self._read_banner(self._banner_line, "banner from the MCU")
+        if self.plant:
+            self._connect_plant()
+
+    def _banner_line(self, line: str) -> bool:
+        """The `uart <path>` (and `plant <address>`, `can <path>`) lines on the MCU's stdout."""
+        word, _, rest = line.partition(" ")
+        if word == "can":
+            self.can_slave = rest
+        elif word == "uart":
+            self.uart_slave = rest
+        elif word == "plant":
+            self.plant_address = rest
+        return (self.uart_slave is not None and (not self.plant or self.plant_address is not None)
+                and (not self.can or self.can_slave is not None))
 
     def _connect_plant(self) -> None:
         assert self.plant_address is not None
@@ -288,13 +175,6 @@ class HostMcu(McuProcess):
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         s.settimeout(self.step_timeout)
         self._sock = s
-
-    def stop(self) -> int:
-        """SIGTERM, wait, return the exit code (safe to call twice)."""
-        if self.proc is None:
-            return self._stopped_code()
-        self._end_process()
-        return self._release()
 
     # ---- plant port -----------------------------------------------------------------------
 

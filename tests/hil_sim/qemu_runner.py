@@ -45,11 +45,9 @@ import fcntl
 import json
 import os
 import re
-import selectors
 import shutil
 import socket
 import struct
-import subprocess
 import tempfile
 import termios
 import threading
@@ -57,14 +55,14 @@ import time
 import tty
 from pathlib import Path
 
-from tests.hil_sim.mcu_runner import (PLANT_IN, PLANT_OUT, PLANT_OUTPUTS, PLANT_STEP, McuError, McuProcess,
-                                      PlantOut, build)
+from tests.hil_sim.mcu_process import McuError, McuProcess
+from tests.hil_sim.mcu_runner import PLANT_IN, PLANT_OUT, PLANT_OUTPUTS, PLANT_STEP, PlantOut, build
 
 QEMU = "qemu-system-arm"
 MACHINE = "netduinoplus2"
 BOARD = "netduinoplus2"
 UNIX_PATH_MAX = 100
-_PTY_LINE = re.compile(rb"char device redirected to (\S+) \(label serial0\)")
+_PTY_LINE = re.compile(r"char device redirected to (\S+) \(label serial0\)")
 _CRC = struct.Struct("<H")
 # PLANT_IN with the QEMU board's use of the last reserved word: hold_ms (offset 28, 0 = run free)
 PLANT_IN_QEMU = struct.Struct("<B3xiiH2xQII")
@@ -111,18 +109,16 @@ class QemuMcu(McuProcess):
             raise ValueError("drive must be differential or ackermann, not %r" % drive)
         # The image boots with differential drive (no command line on a chip); the computer selects
         # the drive with PARAM_SET drive_type after HELLO, as the loop's configure() does.
-        self.workdir = Path(workdir)
+        super().__init__(workdir, start_timeout)
         self.clock = clock
         self.drive = drive
         self.plant = plant
         self.image = Path(image) if image else None
-        self.start_timeout = start_timeout
         self.keepalive_s = keepalive_s
         self.link_path = str(self.workdir / "mcu_uart")
         self.can_path: str | None = None
         self.uart_slave: str | None = None
         self.plant_address: str | None = None
-        self.proc: subprocess.Popen | None = None
         self.plant_out_count = 0          # PLANT_OUT records received
         self.plant_bad_frames = 0         # frames with a wrong length or CRC
         self.plant_in_sent = 0            # PLANT_IN records written (keepalives included)
@@ -135,7 +131,7 @@ class QemuMcu(McuProcess):
         self._qmp_sock: socket.socket | None = None
         self._qmp_file = None
         self._slave_fd: int | None = None
-        self._sock: socket.socket | None = None
+        self._sock_path = ""
         self._sockdir: str | None = None
         self._send_lock = threading.Lock()
         self._lock = threading.Lock()
@@ -144,18 +140,14 @@ class QemuMcu(McuProcess):
         self._last_in: bytes | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._returncode: int | None = None
-        self._stderr_path = self.workdir / "mcu_stderr.log"
-        self._finalizer = None
 
-    # ---- lifecycle ------------------------------------------------------------------------
+    # ---- lifecycle hooks (mcu_process.McuProcess) -------------------------------------------
 
-    def start(self) -> "QemuMcu":
+    def _command(self) -> tuple[list[str], dict]:
         why = missing_tools() if self.image is None else (None if shutil.which(QEMU) else QEMU + " not installed")
         if why:
             raise McuError(why)
         image = self.image or build(BOARD)
-        self.workdir.mkdir(parents=True, exist_ok=True)
         sock_path = str(self.workdir / "mcu_plant.sock")
         if len(sock_path) > UNIX_PATH_MAX:
             self._sockdir = tempfile.mkdtemp(prefix="ains-qemu-")
@@ -165,45 +157,28 @@ class QemuMcu(McuProcess):
             if os.path.exists(path):
                 os.unlink(path)
         self.plant_address = "unix:" + sock_path
+        self._sock_path, self._qmp_path = sock_path, qmp_path
         args = [QEMU, "-M", MACHINE, "-kernel", str(image), "-nographic", "-monitor", "none",
                 "-qmp", "unix:%s,server=on,wait=off" % qmp_path,
                 "-serial", "pty", "-serial", "unix:%s,server=on,wait=on" % sock_path]
-        self._qmp_path = qmp_path
-        self._spawn(args, start_new_session=True)
-        try:
-            self._attach_uart()
-            self._connect_plant(sock_path)
-        except BaseException:
-            self.stop()
-            raise
+        return args, {"start_new_session": True}
+
+    def _ready(self) -> None:
+        self._read_banner(self._pty_line, "pty from QEMU")
+        self._attach_uart()
+        self._connect_plant(self._sock_path)
         self._thread = threading.Thread(target=self._plant_loop, name="qemu-plant", daemon=True)
         self._thread.start()
-        return self
+
+    def _pty_line(self, line: str) -> bool:
+        m = _PTY_LINE.search(line)
+        if m:
+            self.uart_slave = m.group(1)
+        return m is not None
 
     def _attach_uart(self) -> None:
-        """Find serial0's pty in QEMU's banner, hold its slave open (raw) and link it at link_path."""
-        assert self.proc is not None and self.proc.stdout is not None
-        deadline = time.monotonic() + self.start_timeout
-        buf = b""
-        fd = self.proc.stdout.fileno()
-        with selectors.DefaultSelector() as sel:
-            sel.register(fd, selectors.EVENT_READ)
-            while True:
-                m = _PTY_LINE.search(buf)
-                if m:
-                    break
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise McuError("no pty from QEMU within %.1f s; stderr: %s"
-                                   % (self.start_timeout, self.stderr_text()))
-                if not sel.select(left):
-                    continue
-                chunk = os.read(fd, 4096)
-                if not chunk:
-                    raise McuError("QEMU exited at start (code %s); stderr: %s"
-                                   % (self.proc.wait(), self.stderr_text()))
-                buf += chunk
-        self.uart_slave = m.group(1).decode()
+        """Hold serial0's pty slave open (raw) and link it at link_path."""
+        assert self.uart_slave is not None
         self._slave_fd = os.open(self.uart_slave, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         tty.setraw(self._slave_fd)
         if os.path.lexists(self.link_path):
@@ -229,6 +204,31 @@ class QemuMcu(McuProcess):
                 time.sleep(0.01)
         s.settimeout(self.keepalive_s)
         self._sock = s
+
+    def _before_end(self) -> None:
+        """The plant thread and the QMP socket go before QEMU does."""
+        self._stop.set()
+        if self._qmp_sock is not None:
+            self._qmp_file.close()
+            self._qmp_sock.close()
+            self._qmp_sock = self._qmp_file = None
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
+    def _after_end(self) -> None:
+        """The pty slave, the link symlink (if still ours, as udev on unplug), the socket dir."""
+        if self._slave_fd is not None:
+            os.close(self._slave_fd)
+            self._slave_fd = None
+        try:
+            if self.uart_slave and os.readlink(self.link_path) == self.uart_slave:
+                os.unlink(self.link_path)
+        except OSError:
+            pass
+        if self._sockdir is not None:
+            shutil.rmtree(self._sockdir, ignore_errors=True)
+            self._sockdir = None
 
     # ---- pause / resume (QMP) -------------------------------------------------------------
 
@@ -279,32 +279,6 @@ class QemuMcu(McuProcess):
                 return
             if "error" in reply or not reply:
                 raise McuError("QMP %s failed: %r" % (command, reply))
-
-    def stop(self) -> int:
-        """End QEMU, wait, return its exit code (safe to call twice)."""
-        self._stop.set()
-        if self._qmp_sock is not None:
-            self._qmp_file.close()
-            self._qmp_sock.close()
-            self._qmp_sock = self._qmp_file = None
-        if self._thread is not None:
-            self._thread.join(5.0)
-            self._thread = None
-        if self.proc is None:
-            return self._stopped_code()
-        self._end_process()
-        if self._slave_fd is not None:
-            os.close(self._slave_fd)
-            self._slave_fd = None
-        try:
-            if self.uart_slave and os.readlink(self.link_path) == self.uart_slave:
-                os.unlink(self.link_path)
-        except OSError:
-            pass
-        if self._sockdir is not None:
-            shutil.rmtree(self._sockdir, ignore_errors=True)
-            self._sockdir = None
-        return self._release()
 
     # ---- plant port -----------------------------------------------------------------------
 

@@ -1,5 +1,5 @@
 """The simulated world in virtual time: course, vehicle, camera (frame rate, capture latency, faults)
-and the run's metrics. Both the direct loop (`direct.py`) and the full HIL run (`cli.py`) drive it
+and the run's metrics. Both the direct loop (`direct.py`) and the full HIL run (`rig.py`) drive it
 with 1 ms physics steps and take camera frames from it when they are due.
 """
 from __future__ import annotations

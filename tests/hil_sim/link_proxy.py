@@ -1,0 +1,131 @@
+"""The link proxy: the simulated UART between the vehicle computer and the MCU, with the link faults
+inside it (as ArduPilot's SITL UART drops bytes on purpose)."""
+from __future__ import annotations
+
+import os
+import select
+import time
+import tty
+from pathlib import Path
+
+import numpy as np
+
+PROXY_WAIT_S = 3.0              # how long the proxy waits for bytes the computer said it wrote
+
+
+class LinkProxy:
+    """Sits between the computer's UART and the MCU's: forwards and counts bytes, delays the
+    computer's bytes by its processing time, and injects the link faults (cut, loss, corruption).
+
+    The computer opens `path` (a pty of ours); we hold the MCU's pty (`mcu_path`). Knowing how many
+    bytes the computer wrote (its link counter), `pump_to_mcu` reads exactly that many before the
+    MCU steps, and `to_mcu` is the MCU's `link_rx_total`: the run is deterministic.
+    """
+
+    def __init__(self, mcu_path: str, workdir: Path, faults, seed: int, delay_us: int = 0) -> None:
+        self.faults = faults
+        self.rng = np.random.default_rng(seed + 23)
+        self.delay_us = delay_us
+        self.mcu_fd = os.open(mcu_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self.mcu_fd)
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.path = workdir / "computer_uart"
+        if self.path.is_symlink() or self.path.exists():
+            self.path.unlink()
+        self.path.symlink_to(os.ttyname(self.slave))
+        self.from_computer = 0
+        self.to_mcu = 0
+        self.dropped = 0
+        self.corrupted = 0
+        self.queue: list[tuple[int, bytes]] = []
+
+    def _filter(self, data: bytes, t_s: float) -> bytes:
+        f = self.faults
+        if f.link_cut_at(t_s):
+            self.dropped += len(data)
+            return b""
+        if not (f.loss or f.corrupt):
+            return data
+        buf = np.frombuffer(data, np.uint8).copy()
+        if f.corrupt:
+            hit = self.rng.random(len(buf)) < f.corrupt
+            if hit.any():
+                bits = self.rng.integers(0, 8, int(hit.sum()))
+                buf[hit] ^= (1 << bits).astype(np.uint8)
+                self.corrupted += int(hit.sum())
+        if f.loss:
+            keep = self.rng.random(len(buf)) >= f.loss
+            self.dropped += int((~keep).sum())
+            buf = buf[keep]
+        return buf.tobytes()
+
+    def pump_to_mcu(self, t_us: int, expect_total: int) -> None:
+        """Read what the computer wrote (at least `expect_total` bytes in all), release what is due."""
+        deadline = None
+        while True:
+            try:
+                chunk = os.read(self.master, 65536)
+            except BlockingIOError:
+                chunk = b""
+            except OSError:          # the computer closed its end (EIO): nothing to read
+                chunk = b""
+            if chunk:
+                self.from_computer += len(chunk)
+                self.queue.append((t_us + self.delay_us, chunk))
+                continue
+            if self.from_computer >= expect_total:
+                break
+            if deadline is None:
+                deadline = time.monotonic() + PROXY_WAIT_S
+            elif time.monotonic() > deadline:
+                raise RuntimeError(f"link proxy: the computer reported {expect_total} bytes written, "
+                                   f"only {self.from_computer} arrived within {PROXY_WAIT_S:g} s")
+            select.select([self.master], [], [], 0.01)
+        while self.queue and self.queue[0][0] <= t_us:
+            _, chunk = self.queue.pop(0)
+            out = self._filter(chunk, t_us * 1e-6)
+            while out:
+                try:
+                    n = os.write(self.mcu_fd, out)
+                except BlockingIOError:
+                    time.sleep(0.0005)
+                    continue
+                self.to_mcu += n
+                out = out[n:]
+
+    def pump_from_mcu(self, t_us: int) -> None:
+        """MCU -> computer: telemetry and answers, cut with the link, otherwise passed through."""
+        while True:
+            try:
+                chunk = os.read(self.mcu_fd, 65536)
+            except (BlockingIOError, OSError):
+                return
+            if not chunk:
+                return
+            if self.faults.link_cut_at(t_us * 1e-6):
+                continue
+            try:
+                os.write(self.master, chunk)
+            except (BlockingIOError, OSError):
+                pass                     # the computer is not reading: a real UART drops too
+
+    def close(self) -> None:
+        for fd in (self.mcu_fd, self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+
+
+def link_keys(link: str, port) -> dict:
+    """`[link]` keys for the computer's side: the UART, or CAN through python-can's slcan backend
+    (the proxy forwards the slcan ASCII bytes between the computer's pty and the MCU's slcan pty)."""
+    if link == "can":
+        return {"kind": "can", "interface": "slcan", "channel": str(port)}
+    return {"kind": "serial", "port": str(port)}

@@ -1,0 +1,197 @@
+"""One closed-loop run (`run_once`): checks the options, picks the vehicle computer and the MCU tier,
+and drives the course; the HIL run with the host MCU build (`run_hil`) lives here too."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from firmware.config import replace
+from tests.hil_sim.direct import CONTROLLERS, PROCESSING_US, course_config, run_direct
+from tests.hil_sim.floor import floor_fields
+from tests.hil_sim.hil_run import HilRun, run_dir
+from tests.hil_sim.inproc_computer import InprocComputer
+from tests.hil_sim.link_proxy import LinkProxy
+from tests.hil_sim.loop_process import LoopProcess
+from tests.hil_sim.mcu_runner import HostMcu, PlantOut, build
+from tests.hil_sim.paced import drive_paced
+from tests.hil_sim.qemu_runner import BOARD, QemuMcu, missing_tools
+from tests.hil_sim.world import World
+
+
+class UsageError(Exception):
+    """A command-line value the simulator cannot use; one line for the user."""
+
+
+def loop_program_available() -> bool:
+    return (Path(__file__).resolve().parents[2] / "firmware" / "loop.py").exists()
+
+
+def pick_vehicle(vehicle: str, controller: str) -> str:
+    if controller == "ir" and vehicle == "process":
+        raise UsageError("--controller ir: the IR baseline has no camera and runs in the simulator "
+                         "(--vehicle inproc or direct)")
+    if vehicle != "auto":
+        return vehicle
+    if controller == "ir":
+        return "inproc"
+    return "process" if loop_program_available() else "inproc"
+
+
+def run_once(course, cfg, controller: str, speed: float, faults, vehicle: str = "auto", mcu: str = "host",
+             clock: str = "lockstep", link: str = "uart", gcs: str | None = None, seed: int = 1,
+             progress=None, workdir: Path | None = None, wait_arm: bool = False,
+             vehicle_tables: dict | None = None, record: str | None = None,
+             camera_replay: str | None = None) -> tuple[dict, object]:
+    """One run by whichever path `vehicle` names; returns (report, world). `vehicle_tables`: more
+    overlay tables for the vehicle program (process mode), e.g. the console's."""
+    if wait_arm and not (gcs or vehicle_tables):
+        raise UsageError("--wait-arm: needs --gcs URL (a ground station must arm the vehicle)")
+    if controller not in CONTROLLERS:
+        raise UsageError(f"--controller: unknown controller {controller!r} (have {', '.join(CONTROLLERS)})")
+    if not 0.05 <= speed <= cfg.drive.max_speed_m_s:
+        raise UsageError(f"--speed: {speed:g} m/s is outside 0.05..{cfg.drive.max_speed_m_s:g} "
+                         f"([drive] max_speed_m_s)")
+    cfg = replace(cfg, "loop", speed_m_s=speed)
+    cfg = course_config(cfg, course)
+    mode = pick_vehicle("inproc" if mcu == "qemu" and vehicle == "auto" else vehicle, controller)
+    if vehicle_tables and mode != "process":
+        raise UsageError(f"--console: the browser console is part of the vehicle program, which "
+                         f"this run does not start (vehicle {mode}; use --vehicle process, --mcu host)")
+    if gcs and mode != "process":
+        raise UsageError(f"--gcs: the ground-station link is part of the vehicle program, which this "
+                         f"run does not start (vehicle {mode}; use --vehicle process, --mcu host)")
+    if (record or camera_replay) and (mode != "process" or mcu != "host"):
+        raise UsageError(f"--record/--camera-replay: need the vehicle program with the host MCU "
+                         f"(this run: vehicle {mode}, MCU {mcu}; use --vehicle process --mcu host)")
+    t0 = time.monotonic()
+    if mode == "direct":
+        rep, world = run_direct(course, cfg, controller, faults, seed=seed, progress=progress)
+    elif mcu == "qemu":                  # tier 2: the STM32 image in QEMU, paced (tests/hil_sim/paced.py)
+        if mode != "inproc":
+            raise UsageError("--mcu qemu: the realtime tier runs the vehicle computer in process "
+                             "(--vehicle inproc)")
+        rep, world = run_qemu(course, cfg, controller, faults, seed=seed, progress=progress,
+                              workdir=workdir, link=link)
+    else:
+        if mcu != "host":
+            raise UsageError(f"--mcu {mcu}: a real board on a serial port is not wired into the "
+                             "simulator yet (have host, qemu)")
+        rep, world = run_hil(course, cfg, controller, faults, mode=mode, gcs=gcs, seed=seed,
+                             progress=progress, workdir=workdir, link=link, clock=clock,
+                             wait_arm=wait_arm, vehicle_tables=vehicle_tables, record=record,
+                             camera_replay=camera_replay)
+    if record:
+        from tests.hil_sim.record import add_ground_truth
+        rep["record_truth_samples"] = add_ground_truth(record, world)
+    rep["wall_s"] = round(time.monotonic() - t0, 3)
+    rep.update(floor_fields(world.recorder.course, cfg.drive, world.vehicle.plant.grip_m_s2, rep,
+                            stops=world.delivery.stops()))
+    return rep, world
+
+
+def build_for(target: str, what: str) -> Path:
+    """`make -C mcu target`, or a UsageError naming make's first (and last) line."""
+    try:
+        return build(target)
+    except RuntimeError as exc:
+        lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+        raise UsageError(f"{what}: {lines[0]} {lines[-1] if len(lines) > 1 else ''}".rstrip()) from None
+
+
+def run_hil(course, cfg, controller: str, faults, mode: str, gcs: str | None = None, seed: int = 1,
+            progress=None, workdir: Path | None = None, link: str = "uart",
+            clock: str = "lockstep", wait_arm: bool = False,
+            vehicle_tables: dict | None = None, record: str | None = None,
+            camera_replay: str | None = None) -> tuple[dict, object]:
+    """Drive the course with the real MCU host build; `mode` = process | inproc.
+
+    lockstep: the world owns time (docs/hil.md). realtime: the MCU runs its own 1 kHz clock, the
+    vehicle program its monotonic clock; the world steps 1 ms per millisecond of wall time (catching
+    up when a frame's rendering made it late), sends encoder counts and takes the MCU's newest
+    outputs. Not repeatable, by nature."""
+    build_for("host", "--mcu host: cannot build the MCU host program")
+    realtime = clock == "realtime"
+    with run_dir(workdir, "ains-hil-") as wd:
+        world = World(course, cfg, faults, seed=seed, camera=controller != "ir")
+        world.interactive = wait_arm
+        if camera_replay:
+            from tests.hil_sim.record import RecordedCamera
+            world.renderer = RecordedCamera(camera_replay, world, cfg.camera)
+        mcu = HostMcu(wd, clock=clock, drive=cfg.drive.type, can=link == "can")
+        run = HilRun(world, mcu, mode, controller, link, "host-" + clock)
+        try:
+            mcu.start()
+            run.proxy = LinkProxy(mcu.can_path if link == "can" else mcu.link_path, wd, faults, seed,
+                                  delay_us=PROCESSING_US if mode == "process" and not realtime else 0)
+            if mode == "process":
+                run.computer = LoopProcess(cfg, controller, run.proxy.path, wd, world, gcs, link=link,
+                                           realtime=realtime, wait_arm=wait_arm,
+                                           vehicle_tables=vehicle_tables, record=record)
+            else:
+                run.computer = InprocComputer(cfg, controller, run.proxy.path, world, link=link)
+            reason = _drive_host(run, realtime, progress)
+            return run.report(reason, {}), world
+        finally:
+            run.close()
+
+
+def run_qemu(course, cfg, controller: str, faults, seed: int = 1, progress=None,
+             workdir: Path | None = None, link: str = "uart") -> tuple[dict, object]:
+    """Drive the course with the firmware in QEMU, paced in slices (tests/hil_sim/paced.py)."""
+    if link != "uart":
+        raise UsageError("--mcu qemu: QEMU emulates no CAN controller; use --link uart")
+    why = missing_tools()
+    if why:
+        raise UsageError("--mcu qemu: " + why)
+    image = build_for(BOARD, "--mcu qemu: cannot build the netduinoplus2 image")
+    with run_dir(workdir, "ains-hil-qemu-") as wd:
+        world = World(course, cfg, faults, seed=seed, camera=controller != "ir")
+        mcu = QemuMcu(wd, drive=cfg.drive.type, image=image)
+        run = HilRun(world, mcu, "inproc", controller, link, "qemu-realtime")
+        try:
+            mcu.start()
+            run.proxy = LinkProxy(mcu.link_path, wd, faults, seed)
+            run.computer = InprocComputer(cfg, controller, run.proxy.path, world, link=link)
+            reason, fields = drive_paced(run, progress)
+            return run.report(reason, fields), world
+        finally:
+            run.close()
+
+
+def _drive_host(run: HilRun, realtime: bool, progress) -> str:
+    """The host build's millisecond loop (lockstep: one STEP each; realtime: paced by the wall
+    clock); returns why the run ended."""
+    world, mcu, proxy, computer = run.world, run.mcu, run.proxy, run.computer
+    battery = world.vehicle.plant.battery_mv
+    if realtime:
+        out = PlantOut(state=0, faults=0, out_a=0, out_b=0, time_us=0)
+        wall0 = time.monotonic_ns()
+        if run.mode == "process":
+            computer.wall0_ns = wall0
+    else:
+        out = mcu.step(0, 0, 0, battery, 0)
+    run.state, run.faults, run.faults_seen = out.state, out.faults, out.faults
+    reason = None
+    while reason is None:
+        world.step(out.out_a, out.out_b)
+        t = world.t_us
+        tx = computer.step(world, run.state)
+        blocked = computer.blocked
+        proxy.pump_to_mcu(t, tx)
+        enc_a, enc_b = world.vehicle.encoders()
+        if realtime:
+            mcu.send_plant(enc_a, enc_b, battery)
+            out = mcu.latest() or out
+            ahead_ns = wall0 + t * 1000 - time.monotonic_ns()
+            if ahead_ns > 0:
+                time.sleep(ahead_ns * 1e-9)
+        else:
+            out = mcu.step(t, enc_a, enc_b, battery, 0 if blocked else proxy.to_mcu)
+        run.take(out, t)
+        proxy.pump_from_mcu(t)
+        if blocked:
+            time.sleep(0.0005)       # the loop's boot exchanges run on wall-clock timeouts
+        if progress is not None and t % 100_000 == 0:
+            progress(world)
+        reason = world.finished()
+    return reason
