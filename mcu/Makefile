@@ -4,11 +4,13 @@
 #   make stm32f405   arm-none-eabi-gcc (Cortex-M4F) -> build/stm32f405/motor_ctrl.{elf,bin,hex,map}
 #   make netduinoplus2  the same core for QEMU's netduinoplus2 (-DBOARD_QEMU, plant port on USART2)
 #                    -> build/netduinoplus2/motor_ctrl.{elf,bin,map}, size.txt
+#   make hil         a real STM32F405 with that plant port on USART2 (-DBOARD_HIL, the chip's clocks)
+#                    -> build/hil/motor_ctrl.{elf,bin,hex,map}, size.txt
 #   make lib         core as a shared library for the ctypes tests -> build/lib/libmc_core.so
 #   make lib-asan    the same under ASan/UBSan (LD_PRELOAD libasan) -> build/lib-asan/libmc_core.so
 #   make tools       frame vector checker + parser bench (plain and ASan) -> build/tools/
 #   make fuzz        clang libFuzzer over decoder + command handler -> build/fuzz/fuzz_frames
-#   make all         host host-asan stm32f405 netduinoplus2 lib lib-asan tools
+#   make all         host host-asan stm32f405 netduinoplus2 hil lib lib-asan tools
 # Build id: the first 32 bits of SHA-256 over the board name, the image's sources (core + board
 # files) and this Makefile, so the same sources give the same id; written as hex to
 # build/<board>/build_id.txt and compiled in (HELLO reports it; symbol mc_build_id in the ELF).
@@ -28,14 +30,15 @@ HOST_ID   := $(call id_of,$(HOST_SRC) $(HDRS) Makefile,host)
 STM_SRC   := $(CORE) board/stm32f405.c board/stm32f405_startup.c board/stm32f405_can.c
 STM_ID    := $(call id_of,$(STM_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h Makefile,stm32f405)
 
-.PHONY: all host host-asan stm32f405 netduinoplus2 lib lib-asan tools fuzz clean check-cross
+.PHONY: all host host-asan stm32f405 netduinoplus2 hil lib lib-asan tools fuzz clean check-cross
 
-all: host host-asan stm32f405 netduinoplus2 lib lib-asan tools
+all: host host-asan stm32f405 netduinoplus2 hil lib lib-asan tools
 
 host: $(B)/host/motor_ctrl $(B)/host/build_id.txt
 host-asan: $(B)/host-asan/motor_ctrl $(B)/host-asan/build_id.txt
 stm32f405: check-cross $(B)/stm32f405/motor_ctrl.elf $(B)/stm32f405/build_id.txt
 netduinoplus2: check-cross $(B)/netduinoplus2/motor_ctrl.elf $(B)/netduinoplus2/build_id.txt
+hil: check-cross $(B)/hil/motor_ctrl.elf $(B)/hil/build_id.txt
 lib: $(B)/lib/libmc_core.so
 lib-asan: $(B)/lib-asan/libmc_core.so
 tools: $(B)/tools/frametool $(B)/tools/frametool-asan
@@ -116,6 +119,22 @@ $(B)/netduinoplus2/motor_ctrl.elf: $(QEMU_SRC) $(HDRS) board/stm32f405.ld board/
 $(B)/netduinoplus2/build_id.txt: $(QEMU_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h board/netduinoplus2.h Makefile
 	@mkdir -p $(@D)
 	@echo $(QEMU_ID) > $@
+
+# The HIL build for a real STM32F405 board: the chip's clocks, pins, IWDG and CAN, with the plant
+# port of the QEMU variant on USART2 (PA2/PA3, 921600 baud): docs/hil.md "With your board".
+HIL_ID := $(call id_of,$(QEMU_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h board/netduinoplus2.h Makefile,hil)
+$(B)/hil/motor_ctrl.elf: $(QEMU_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h board/netduinoplus2.h Makefile
+	@mkdir -p $(@D)
+	$(CROSS)gcc $(filter-out -DBUILD_ID=%,$(STM_CFLAGS)) -DBUILD_ID=0x$(HIL_ID)u -DBOARD_HIL \
+	    -DBOARD_ID=BOARD_STM32F405_HIL -T board/stm32f405.ld -nostartfiles --specs=nano.specs \
+	    --specs=nosys.specs -Wl,--gc-sections -Wl,-Map=$(B)/hil/motor_ctrl.map -o $@ $(QEMU_SRC) -lm
+	$(CROSS)objcopy -O binary $@ $(B)/hil/motor_ctrl.bin
+	$(CROSS)objcopy -O ihex $@ $(B)/hil/motor_ctrl.hex
+	$(CROSS)size $@ | tee $(B)/hil/size.txt
+
+$(B)/hil/build_id.txt: $(QEMU_SRC) $(HDRS) board/stm32f405.ld board/stm32f405_regs.h board/netduinoplus2.h Makefile
+	@mkdir -p $(@D)
+	@echo $(HIL_ID) > $@
 
 clean:
 	rm -rf $(B)

@@ -12,6 +12,7 @@
 #define BOARD_HOST          0u
 #define BOARD_STM32F405     1u
 #define BOARD_NETDUINOPLUS2 2u
+#define BOARD_STM32F405_HIL 3u   /* a real STM32F405 with the plant port on USART2 (make hil) */
 
 void hal_init(void);                                          /* clocks, pins, peripherals; outputs off */
 size_t hal_uart_read(uint8_t *buf, size_t cap);               /* link bytes received so far (non-blocking) */

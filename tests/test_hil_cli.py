@@ -55,3 +55,15 @@ def test_compare_progress_says_which_controller_of_how_many(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.splitlines()[0].startswith("ains     1/2 [")
     assert any(line.startswith("paper    2/2 [") for line in err.splitlines()), err
+
+
+@pytest.mark.parametrize("argv,want", [
+    (["--mcu", "/dev/null"], "hil_sim run: --mcu /dev/null: a board needs --plant-port PORT2 too"),
+    (["--mcu", "/nonexistent/ttyUSB9", "--plant-port", "/dev/null"],
+     "hil_sim run: --mcu /nonexistent/ttyUSB9: no such serial port"),
+    (["--mcu", "qemu", "--plant-port", "/dev/null"], "hil_sim run: --plant-port: a board's second port"),
+])
+def test_board_ports_are_checked_before_anything_starts(capsys, argv, want):
+    """--mcu PORT (a real board, docs/hil.md "With your board") needs its plant port, and both exist."""
+    assert cli.main(argv + ["--course", "small", "--quiet"], "run") == 2
+    assert _one_line(capsys).startswith(want)

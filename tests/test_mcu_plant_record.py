@@ -7,7 +7,7 @@ import struct
 from pathlib import Path
 
 from tests.hil_sim.mcu_runner import PLANT_IN, PLANT_OUT, PLANT_OUTPUTS, PLANT_STEP
-from tests.hil_sim.qemu_runner import PLANT_IN_QEMU
+from tests.hil_sim.plant_port import PLANT_IN_QEMU
 
 HEADER = Path(__file__).resolve().parents[1] / "mcu" / "board" / "plant.h"
 

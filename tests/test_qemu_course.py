@@ -1,5 +1,5 @@
 """The full HIL run on the QEMU tier (`hil_sim run --mcu qemu`): the small course closed-loop with the
-STM32F405 firmware in QEMU (realtime in 4 ms slices paced by the firmware's hold, tests/hil_sim/
+vehicle program (`python -m firmware`, its own process) and the STM32F405 firmware in QEMU (realtime in 4 ms slices paced by the firmware's hold, tests/hil_sim/
 paced.py), its tracking beside the host tier's (lockstep) on the same course with the same
 (default) configuration, and a link cut that the firmware's command watchdog ends. Thresholds are
 generous: QEMU timing is not deterministic."""
@@ -35,6 +35,7 @@ def test_small_course_closed_loop_on_qemu_beside_host(tmp_path):
     print("qemu pacing: %d grants, %.1f s waiting for the MCU, world behind the MCU p99 %.1f ms"
           % (qemu["rt_grants"], qemu["rt_mcu_run_s"], qemu["rt_lag_ms_p99"]))
     assert qemu["mcu"] == "qemu-realtime" and host["mcu"] == "host-lockstep"
+    assert qemu["mode"] == "process" and qemu["loop_ticks"] > 300     # the vehicle program drove
     assert host["completed"], host["end_reason"]
     assert qemu["completed"], qemu["end_reason"]
     assert qemu["mcu_faults_seen"] == 0

@@ -1,6 +1,7 @@
-/* QEMU netduinoplus2: the plant port on USART2 (QEMU's serial1).
+/* The plant port on USART2: QEMU netduinoplus2 (QEMU's serial1) and the HIL build for a real
+ * STM32F405 board (-DBOARD_HIL: USART2 on PA2/PA3 at PLANT_BAUD, TIM2 on the chip's clock).
  *
- * The rest of the board is board/stm32f405.c built with -DBOARD_QEMU (see there). QEMU models no
+ * The rest of the board is board/stm32f405.c built with -DBOARD_QEMU or -DBOARD_HIL (see there). QEMU models no
  * pins, no encoder mode and no ADC input worth reading, so the outputs, encoder counts and battery
  * voltage travel over USART2 instead, as the records PLANT_IN / PLANT_OUT of docs/protocol.md:
  *
@@ -40,8 +41,16 @@
 #define USART2_BASE     0x40004400u
 #define RCC_APB1_USART2 (1u << 17)
 #define APB1_HZ         42000000u
+#ifdef BOARD_QEMU
 #define PLANT_BAUD      115200u     /* QEMU ignores the rate; set as on a real chip */
 #define TIM_CLK_HZ      1000000000u /* QEMU 7.2 clocks its STM32 timers at 1 GHz (the model's default) */
+#else
+/* The HIL build on a real chip: a PLANT_OUT (28 bytes on the wire) every millisecond needs more than
+ * 280 kbit/s; 921600 (BRR 46: 913 kbit/s, -0.9 %) leaves room for PLANT_IN. TIM2 runs on the APB1
+ * timer clock, 2 x 42 MHz. */
+#define PLANT_BAUD      921600u
+#define TIM_CLK_HZ      84000000u
+#endif
 
 #define PLANT_IN_ENC    COBS_ENCODE_MAX(PLANT_IN_LEN + 2u)   /* COBS of record + crc */
 #define PLANT_OUT_WIRE  COBS_WIRE_MAX(PLANT_OUT_LEN + 2u)    /* ... and the 0x00 */
@@ -256,6 +265,11 @@ void qemu_plant_send(void)
     wire[r.len] = 0u;
     size_t n = r.len + 1u;
     for (size_t i = 0; i < n; i++) {
+#ifndef BOARD_QEMU
+        while (!(USART_SR(USART2_BASE) & USART_SR_TXE)) {
+            /* a real USART: ~0.3 ms per record at PLANT_BAUD, inside the 1 ms tick */
+        }
+#endif
         USART_DR(USART2_BASE) = wire[i]; /* QEMU: sent at once, TXE always set */
     }
 }

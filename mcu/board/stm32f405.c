@@ -13,10 +13,15 @@
  * Boot    ENTER_BOOTLOADER: a magic word in .noinit + software reset; the reset handler jumps to
  *         the ROM bootloader at 0x1FFF0000 before anything (the IWDG included) is started.
  *
- * QEMU netduinoplus2 (make netduinoplus2) reuses this file with -DBOARD_QEMU: no waiting on RCC
- * ready bits (RCC is not emulated), no GPIO/IWDG set-up, polled UART TX (QEMU raises no TXE
- * interrupt); outputs, encoder counts and battery travel over the plant port on USART2
- * (board/netduinoplus2.c, docs/qemu.md). */
+ * Two variants reuse this file with the plant port (BOARD_PLANT_PORT): outputs, encoder counts and
+ * battery travel over USART2 as PLANT_IN/PLANT_OUT records (board/netduinoplus2.c, docs/qemu.md),
+ * and the milliseconds come from TIM2 so that a simulator can hold the clock at a grant:
+ *   QEMU netduinoplus2 (make netduinoplus2, -DBOARD_QEMU): also BOARD_EMULATED: no waiting on RCC
+ *     ready bits (RCC is not emulated), no GPIO/IWDG set-up, polled UART TX (QEMU raises no TXE
+ *     interrupt), no CAN;
+ *   the HIL build for a real STM32F405 board (make hil, -DBOARD_HIL): the chip's clocks, pins,
+ *     IWDG and CAN as the stm32f405 build, USART2 on PA2 (TX) / PA3 (RX) at PLANT_BAUD
+ *     (docs/hil.md "With your board"). */
 #include <stdbool.h>
 #include <stdint.h>
 #include <string.h>
@@ -26,6 +31,13 @@
 #include "../params.h"
 #include "stm32f405_regs.h"
 #ifdef BOARD_QEMU
+#define BOARD_EMULATED 1
+#define BOARD_PLANT_PORT 1
+#endif
+#ifdef BOARD_HIL
+#define BOARD_PLANT_PORT 1
+#endif
+#ifdef BOARD_PLANT_PORT
 #include "netduinoplus2.h"
 #endif
 
@@ -69,7 +81,7 @@ static uint16_t battery_mv;
 
 void SysTick_Handler(void)
 {
-#ifndef BOARD_QEMU
+#ifndef BOARD_PLANT_PORT
     ms_ticks++;
 #else
     /* QEMU delivers SysTick late (and loses periods) when the host is busy: the milliseconds come
@@ -109,7 +121,7 @@ void USART1_IRQHandler(void)
 
 static void wait_set(volatile uint32_t *reg, uint32_t mask, uint32_t value)
 {
-#ifndef BOARD_QEMU
+#ifndef BOARD_EMULATED
     for (uint32_t i = 0; i < RCC_WAIT_LOOPS && (*reg & mask) != value; i++) {
     }
 #else
@@ -152,11 +164,16 @@ static void pin_mode(uint32_t port, uint32_t pin, uint32_t mode, uint32_t af)
 static void pins_init(void)
 {
     RCC_AHB1ENR |= RCC_AHB1_GPIOA | RCC_AHB1_GPIOB | RCC_AHB1_GPIOC | RCC_AHB1_GPIOE;
-#ifndef BOARD_QEMU
+#ifndef BOARD_EMULATED
     GPIO_BSRR(GPIOE_BASE) = (1u << (8u + 16u)) | (1u << (10u + 16u)); /* direction pins low */
     pin_mode(GPIOA_BASE, 9u, GPIO_MODE_AF, 7u);    /* USART1 TX */
     pin_mode(GPIOA_BASE, 10u, GPIO_MODE_AF, 7u);   /* USART1 RX */
     GPIO_PUPDR(GPIOA_BASE) |= 1u << (2u * 10u);    /* RX pull-up: an open line reads idle */
+#ifdef BOARD_PLANT_PORT
+    pin_mode(GPIOA_BASE, 2u, GPIO_MODE_AF, 7u);    /* USART2 TX: the plant port */
+    pin_mode(GPIOA_BASE, 3u, GPIO_MODE_AF, 7u);    /* USART2 RX */
+    GPIO_PUPDR(GPIOA_BASE) |= 1u << (2u * 3u);
+#endif
     pin_mode(GPIOE_BASE, 9u, GPIO_MODE_AF, 1u);    /* TIM1 CH1 */
     pin_mode(GPIOE_BASE, 11u, GPIO_MODE_AF, 1u);   /* TIM1 CH2 */
     pin_mode(GPIOE_BASE, 8u, GPIO_MODE_OUT, 0u);   /* left direction */
@@ -206,7 +223,7 @@ static void adc_init(void)
 
 static void iwdg_init(void)
 {
-#ifndef BOARD_QEMU
+#ifndef BOARD_EMULATED
     IWDG_KR = IWDG_KEY_START;      /* starting it first also enables LSI */
     IWDG_KR = IWDG_KEY_UNLOCK;
     IWDG_PR = 3u;                  /* /32: 1 kHz */
@@ -228,7 +245,7 @@ void hal_init(void)
     encoder_init(TIM5_BASE);
     adc_init();
     uart_init();
-#ifdef BOARD_QEMU
+#ifdef BOARD_PLANT_PORT
     qemu_plant_init();             /* USART2 plant port, TIM2 clock: before the first SysTick */
 #endif
     SYST_RVR = SYSCLK_HZ / 1000u - 1u;
@@ -263,7 +280,7 @@ size_t hal_uart_write(const uint8_t *buf, size_t len)
         head = (uint16_t)((head + 1u) & (TX_SIZE - 1u));
     }
     tx_head = head;
-#ifndef BOARD_QEMU
+#ifndef BOARD_EMULATED
     USART_CR1(USART1_BASE) |= USART_CR1_TXEIE;
 #else
     /* QEMU's USART raises no TXE interrupt and sends each DR write at once: drain here. */
@@ -308,7 +325,7 @@ static uint32_t duty_ccr(int16_t permille)
 
 void hal_outputs_write(int16_t out_a, int16_t out_b)
 {
-#ifdef BOARD_QEMU
+#ifdef BOARD_PLANT_PORT
     qemu_plant_outputs(out_a, out_b);
 #endif
     if (out_mode == DRIVE_ACKERMANN) {
@@ -324,7 +341,7 @@ void hal_outputs_write(int16_t out_a, int16_t out_b)
 
 void hal_encoders_read(int32_t *enc_a, int32_t *enc_b)
 {
-#ifndef BOARD_QEMU
+#ifndef BOARD_PLANT_PORT
     *enc_a = (int32_t)TIM_CNT(TIM2_BASE);
     *enc_b = (int32_t)TIM_CNT(TIM5_BASE);
 #else
@@ -336,7 +353,7 @@ void hal_encoders_read(int32_t *enc_a, int32_t *enc_b)
 
 uint16_t hal_battery_mv(void)
 {
-#ifdef BOARD_QEMU
+#ifdef BOARD_PLANT_PORT
     battery_mv = qemu_plant_battery_mv(); /* QEMU's ADC converts no input: the plant port says */
 #else
     /* Result of the conversion started last tick, then start the next one: never blocks. */
@@ -353,7 +370,7 @@ uint32_t hal_millis(void) { return ms_ticks; }
 
 uint64_t hal_micros(void)
 {
-#ifdef BOARD_QEMU
+#ifdef BOARD_PLANT_PORT
     return qemu_clock_us();
 #else
     uint32_t ms;
@@ -395,7 +412,7 @@ void stm32_can_filter(uint8_t node);
 int main(void)
 {
     hal_init();
-#ifndef BOARD_QEMU
+#ifndef BOARD_EMULATED
     stm32_can_init(500000u);
     stm32_can_filter(CAN_NODE_ID);
     mc_can_enable(CAN_NODE_ID);
@@ -403,17 +420,17 @@ int main(void)
     mc_init(BOARD_ID, DRIVE_DIFFERENTIAL);
     uint32_t done = ms_ticks;
     for (;;) {
-#ifdef BOARD_QEMU
+#ifdef BOARD_PLANT_PORT
         qemu_plant_poll();
 #endif
         mc_poll();
         if (ms_ticks != done) {
             done++;            /* one tick per SysTick; a late loop catches up tick by tick */
-#ifdef BOARD_QEMU
+#ifdef BOARD_PLANT_PORT
             qemu_plant_tick(done);
 #endif
             mc_tick();
-#ifdef BOARD_QEMU
+#ifdef BOARD_PLANT_PORT
             qemu_plant_send();
 #endif
         } else {

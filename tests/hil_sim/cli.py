@@ -41,6 +41,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=DEFAULT_SPEED, help="cruise speed, m/s (default 2.0)")
     p.add_argument("--link", choices=("uart", "can"), default="uart")
     p.add_argument("--mcu", default="host", help="host | qemu | PORT (a real board's serial port)")
+    p.add_argument("--plant-port", default=None, metavar="PORT2",
+                   help="with --mcu PORT: the board's plant port (USART2 of the hil build, docs/hil.md)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
     p.add_argument("--faults", default="", help="fault spec, e.g. link_cut@5.0,corrupt=1e-3,freeze@3.0+1.0")
     p.add_argument("--gcs", default=None, help="MAVLink ground-station URL for the vehicle program")
@@ -123,7 +125,8 @@ def cmd_run(argv: list[str]) -> int:
         rep, world = run_once(course, cfg, args.controller, args.speed, faults, vehicle=args.vehicle,
                               mcu=args.mcu, clock=args.clock, link=args.link, gcs=args.gcs, seed=args.seed,
                               progress=prog, wait_arm=wait_arm, vehicle_tables=tables,
-                              record=args.record, camera_replay=args.camera_replay)
+                              record=args.record, camera_replay=args.camera_replay,
+                              plant_port=args.plant_port)
     except (UsageError, RecordingError) as exc:
         prog.done()
         print(f"hil_sim run: {exc}", file=sys.stderr)

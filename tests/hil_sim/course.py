@@ -400,8 +400,10 @@ def parse_course(data: Any, path: str = "<course>") -> Course:
 def load_course(path: str | Path | None = None) -> Course:
     """Read and check a course file (default: the 100 m default course)."""
     p = Path(path) if path is not None else DEFAULT_COURSE
-    if not p.exists() and not p.is_absolute() and (COURSES_DIR / p).exists():
-        p = COURSES_DIR / p     # a bare name ("hairpin.json") means one of the shipped courses
+    if not p.exists() and not p.is_absolute():
+        # a bare name ("hairpin.json", or "hairpin") means one of the shipped courses
+        names = (p,) if p.suffix else (p, p.with_name(p.name + ".json"))
+        p = next((COURSES_DIR / n for n in names if (COURSES_DIR / n).exists()), p)
     try:
         text = p.read_text()
     except FileNotFoundError:

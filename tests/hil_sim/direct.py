@@ -1,9 +1,10 @@
 """Closed loop in one process, in virtual time: world + LineDetector + controller, no MCU, no loop process.
 
-For tuning and fast tests. What the real parts do is approximated here:
+For tuning and fast tests. The vehicle's rules are the real ones: the vehicle state machine
+(`firmware/vehicle_state.py`: arming, line lost, reacquire, camera and MCU faults) commands the
+controller. What the real parts do is approximated here:
 - the vehicle loop (`firmware/loop.py`): one tick per delivered camera frame, a fixed processing
-  delay before the setpoint goes out, the line-lost rule (`[loop] line_lost_timeout_s`,
-  `line_lost_speed_factor`, `reacquire_frames`) and the camera timeout (`[camera] frame_timeout_ms`);
+  delay before the setpoint goes out, the camera timeout (`[camera] frame_timeout_ms`);
 - the MCU (`mcu/motor_ctrl.c`, `mcu/control.c`): the setpoint's wire quantisation, the speed ramp
   (accel/decel), the differential mixer (wheel targets capped at max_speed and each ramped at
   accel/decel) with a per-wheel speed PI on a 20 ms encoder window and the dead-band, or the Ackermann servo/ESC pulses, and the command watchdog with failsafe deceleration;
@@ -13,13 +14,15 @@ The full HIL run (`rig.py`) replaces these with the real loop process and the re
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from firmware import vehicle_state as VS
 from firmware.config import Config, replace
-from firmware.protocol import setpoint_units
+from firmware.protocol import STATE_ARMED, setpoint_units
 from tests.hil_sim.course import Course
 from tests.hil_sim.faults import Faults
 from tests.hil_sim.world import World
@@ -161,41 +164,6 @@ class McuModel:
         return self.out
 
 
-class LoopModel:
-    """The vehicle loop's following rules around a controller (a stand-in for firmware/loop.py)."""
-
-    def __init__(self, cfg: Config, controller) -> None:
-        self.cfg, self.ctl = cfg, controller
-        self.lost_since_ns: int | None = None
-        self.seen_run = 0
-        self.following = True
-        self.speed, self.kappa = 0.0, 0.0
-        self.lost_frames = 0
-        self.lost_events = 0
-
-    def tick(self, found: bool, t_ns: int) -> tuple[float, float]:
-        lp = self.cfg.loop
-        if found:
-            self.seen_run += 1
-            if self.following or self.seen_run >= lp.reacquire_frames:
-                if not self.following:
-                    self.following = True
-                self.lost_since_ns = None
-                self.speed, self.kappa = self.ctl.speed_m_s, self.ctl.curvature_1pm
-                return self.speed, self.kappa
-        else:
-            self.seen_run = 0
-            self.lost_frames += 1
-        if self.following and not found:
-            self.following = False
-            self.lost_events += 1
-        if self.lost_since_ns is None:
-            self.lost_since_ns = t_ns
-        if (t_ns - self.lost_since_ns) * 1e-9 < lp.line_lost_timeout_s:
-            return self.speed * lp.line_lost_speed_factor, self.kappa
-        return 0.0, 0.0
-
-
 @dataclass
 class LinkModel:
     """Setpoint delivery under the link faults (seeded, so a run is repeatable)."""
@@ -226,8 +194,10 @@ def make_sim_controller(name: str, cfg: Config):
 
 
 class Computer:
-    """The vehicle computer in the simulator's process: detector + controller + the loop's rules
-    (LoopModel), or the IR follower. `step(world)` returns the setpoint written at this instant, or None."""
+    """The vehicle computer in the simulator's process: detector + controller, commanded by the real
+    vehicle state machine (firmware/vehicle_state.py: arming, line lost, reacquire, camera and MCU
+    faults), or the IR follower. `step(world, mcu_state)` returns the setpoint written at this
+    instant, or None."""
 
     def __init__(self, cfg: Config, controller: str) -> None:
         self.cfg = cfg
@@ -235,7 +205,12 @@ class Computer:
         self.is_ir = controller == "ir"
         self.ctl = make_sim_controller(controller, cfg)
         self.ctl.reset()
-        self.loop = LoopModel(cfg, self.ctl)
+        self.sm = VS.VehicleStateMachine(dataclasses.replace(cfg.loop, auto_arm=True),
+                                         on_transition=self._on_transition)
+        self.inp = VS.StepInput()
+        self.held_curvature = 0.0
+        self.lost_frames = 0
+        self.lost_events = 0
         self.detector = None
         if not self.is_ir:
             from firmware.vision import LineDetector
@@ -245,7 +220,25 @@ class Computer:
         self.camera_fault = False
         self.frame_timeout_us = cfg.camera.frame_timeout_ms * 1000
 
-    def step(self, world: World) -> tuple[float, float] | None:
+    def _on_transition(self, old: int, new: int, why: int, causes: int, now: int) -> None:
+        if new == VS.LINE_LOST:
+            self.lost_events += 1
+
+    def _tick(self, t_us: int, new_frame: bool, found: bool, mcu_state: int, mcu_faults: int) -> tuple[float, float]:
+        """One tick of the state machine; the setpoint as the loop composes it (firmware/loop.py
+        `_setpoint`: the controller's speed times the state's factor, the curvature held while lost)."""
+        inp = self.inp
+        inp.now, inp.new_frame, inp.found = t_us * 1000, new_frame, found
+        inp.camera_ok, inp.mcu_state, inp.mcu_faults = not self.camera_fault, mcu_state, mcu_faults
+        sm = self.sm
+        sm.step(inp)
+        if sm.speed_factor <= 0.0:
+            return 0.0, 0.0
+        if not sm.hold_curvature:
+            self.held_curvature = self.ctl.curvature_1pm
+        return self.ctl.speed_m_s * sm.speed_factor, self.held_curvature
+
+    def step(self, world: World, mcu_state: int = STATE_ARMED, mcu_faults: int = 0) -> tuple[float, float] | None:
         t = world.t_us
         if self.is_ir:
             if t % IR_SENSE_US == 0:
@@ -258,23 +251,23 @@ class Computer:
                 frame, t_cap_ns = got
                 self.last_frame_us = t
                 det = self.detector.detect(frame)
-                if det.found:
-                    self.ctl.update(det, frame, t_cap_ns)
-                sp, k = self.loop.tick(det.found, t * 1000)
+                self.ctl.update(det, frame, t_cap_ns)
+                self.lost_frames += not det.found
+                sp, k = self._tick(t, True, det.found, mcu_state, mcu_faults)
                 if not self.camera_fault:
                     self.outbox.append((t + PROCESSING_US, sp, k))
             elif (not self.camera_fault and t - self.last_frame_us > self.frame_timeout_us
                   and t > self.frame_timeout_us):
-                self.camera_fault = True          # the loop's camera timeout: FAULT, zero speed
+                self.camera_fault = True          # the camera HAL's timeout: the state machine faults
             if self.camera_fault and t % 20000 == 0:
-                self.outbox.append((t, 0.0, 0.0))
+                self.outbox.append((t, *self._tick(t, False, False, mcu_state, mcu_faults)))
         if self.outbox and self.outbox[0][0] <= t:
             _, sp, k = self.outbox.pop(0)
             return sp, k
         return None
 
     def stats(self) -> dict:
-        return {"detector_lost_frames": self.loop.lost_frames, "detector_lost_events": self.loop.lost_events,
+        return {"detector_lost_frames": self.lost_frames, "detector_lost_events": self.lost_events,
                 "camera_fault": self.camera_fault}
 
 
@@ -292,7 +285,7 @@ def run_direct(course: Course, cfg: Config, controller: str, faults: Faults, see
     reason = None
     while reason is None:
         world.step(out_a, out_b)
-        sp = computer.step(world)
+        sp = computer.step(world, mcu.state, mcu.faults)
         if sp is not None and link.delivered(world.t_s):
             mcu.setpoint(*sp)
         enc_a, enc_b = world.vehicle.encoders()

@@ -14,7 +14,8 @@ from tests.hil_sim.link_proxy import link_keys
 
 class InprocComputer:
     """The vehicle computer inside the simulator, talking to the real MCU through firmware.hal.link:
-    HELLO, the `[drive]` parameters, ARM, then setpoints from direct.Computer."""
+    HELLO, the `[drive]` parameters, ARM, then setpoints from direct.Computer (its vehicle state
+    machine sees the MCU's state)."""
 
     def __init__(self, cfg, controller: str, port: Path, world, link: str = "uart") -> None:
         self.computer = Computer(cfg, controller)
@@ -52,7 +53,7 @@ class InprocComputer:
                 link.arm()
                 self.next_us = t + 200_000
         elif self.phase == "run":
-            sp = self.computer.step(world)
+            sp = self.computer.step(world, mcu_state, link.telemetry.faults)
             if sp is not None:
                 link.send_setpoint(*setpoint_units(*sp))
         return link.counters.tx_bytes

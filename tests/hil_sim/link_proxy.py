@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import select
+import termios
 import time
 import tty
 from pathlib import Path
@@ -11,6 +12,21 @@ from pathlib import Path
 import numpy as np
 
 PROXY_WAIT_S = 3.0              # how long the proxy waits for bytes the computer said it wrote
+
+
+def open_tty(path: str, baud: int | None = None) -> int:
+    """A serial port (or pty) raw and non-blocking, at `baud` if given (a USB adapter's speed)."""
+    fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    try:
+        tty.setraw(fd)
+        if baud is not None:
+            attrs = termios.tcgetattr(fd)
+            attrs[4] = attrs[5] = getattr(termios, "B%d" % baud)
+            termios.tcsetattr(fd, termios.TCSANOW, attrs)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
 class LinkProxy:
@@ -22,12 +38,12 @@ class LinkProxy:
     MCU steps, and `to_mcu` is the MCU's `link_rx_total`: the run is deterministic.
     """
 
-    def __init__(self, mcu_path: str, workdir: Path, faults, seed: int, delay_us: int = 0) -> None:
+    def __init__(self, mcu_path: str, workdir: Path, faults, seed: int, delay_us: int = 0,
+                 baud: int | None = None) -> None:
         self.faults = faults
         self.rng = np.random.default_rng(seed + 23)
         self.delay_us = delay_us
-        self.mcu_fd = os.open(mcu_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        tty.setraw(self.mcu_fd)
+        self.mcu_fd = open_tty(mcu_path, baud)
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         os.set_blocking(self.master, False)

@@ -51,6 +51,7 @@ PRODUCTS = {
     "host-asan": BUILD_DIR / "host-asan" / "motor_ctrl",
     "stm32f405": BUILD_DIR / "stm32f405" / "motor_ctrl.elf",
     "netduinoplus2": BUILD_DIR / "netduinoplus2" / "motor_ctrl.elf",
+    "hil": BUILD_DIR / "hil" / "motor_ctrl.elf",
     "lib": BUILD_DIR / "lib" / "libmc_core.so",
     "lib-asan": BUILD_DIR / "lib-asan" / "libmc_core.so",
     "tools": BUILD_DIR / "tools" / "frametool",

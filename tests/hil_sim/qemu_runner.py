@@ -39,36 +39,25 @@ test left behind. QEMU's stderr goes to `workdir/mcu_stderr.log` (`stderr_text()
 """
 from __future__ import annotations
 
-import array
-import binascii
-import fcntl
 import json
 import os
 import re
 import shutil
 import socket
-import struct
 import tempfile
-import termios
-import threading
 import time
 import tty
 from pathlib import Path
 
-from tests.hil_sim.mcu_process import McuError, McuProcess
-from tests.hil_sim.mcu_runner import PLANT_IN, PLANT_OUT, PLANT_OUTPUTS, PLANT_STEP, PlantOut, build
+from tests.hil_sim.mcu_process import McuError
+from tests.hil_sim.mcu_runner import build
+from tests.hil_sim.plant_port import FramedPlantMcu
 
 QEMU = "qemu-system-arm"
 MACHINE = "netduinoplus2"
 BOARD = "netduinoplus2"
 UNIX_PATH_MAX = 100
 _PTY_LINE = re.compile(r"char device redirected to (\S+) \(label serial0\)")
-_CRC = struct.Struct("<H")
-# PLANT_IN with the QEMU board's use of the last reserved word: hold_ms (offset 28, 0 = run free)
-PLANT_IN_QEMU = struct.Struct("<B3xiiH2xQII")
-assert PLANT_IN_QEMU.size == PLANT_IN.size
-
-
 def missing_tools() -> str | None:
     """Why the QEMU tier cannot run here (qemu-system-arm or the ARM toolchain missing), or None."""
     missing = [t for t in (QEMU, "arm-none-eabi-gcc") if shutil.which(t) is None]
@@ -78,25 +67,7 @@ def missing_tools() -> str | None:
             "libnewlib-arm-none-eabi, or run tools/install_deps.sh as root)" % " and ".join(missing))
 
 
-def plant_frame(record: bytes) -> bytes:
-    """A plant-port record on the wire: COBS(record | CRC-16/CCITT-FALSE LE) 0x00."""
-    from firmware.protocol import cobs_encode
-    return cobs_encode(record + _CRC.pack(binascii.crc_hqx(record, 0xFFFF))) + b"\x00"
-
-
-def plant_unframe(encoded: bytes, size: int) -> bytes | None:
-    """The record inside one COBS frame (delimiter removed), or None if length or CRC is wrong."""
-    from firmware.protocol import ProtocolError, cobs_decode
-    try:
-        raw = cobs_decode(encoded)
-    except ProtocolError:
-        return None
-    if len(raw) != size + 2 or binascii.crc_hqx(raw[:size], 0xFFFF) != _CRC.unpack_from(raw, size)[0]:
-        return None
-    return raw[:size]
-
-
-class QemuMcu(McuProcess):
+class QemuMcu(FramedPlantMcu):
     """The netduinoplus2 firmware in QEMU with its UART pty and plant port (see the module docstring)."""
 
     def __init__(self, workdir: Path, *, clock: str = "realtime", drive: str = "differential",
@@ -109,37 +80,23 @@ class QemuMcu(McuProcess):
             raise ValueError("drive must be differential or ackermann, not %r" % drive)
         # The image boots with differential drive (no command line on a chip); the computer selects
         # the drive with PARAM_SET drive_type after HELLO, as the loop's configure() does.
-        super().__init__(workdir, start_timeout)
+        super().__init__(workdir, start_timeout, keepalive_s)
         self.clock = clock
         self.drive = drive
         self.plant = plant
         self.image = Path(image) if image else None
-        self.keepalive_s = keepalive_s
         self.link_path = str(self.workdir / "mcu_uart")
         self.can_path: str | None = None
         self.uart_slave: str | None = None
         self.plant_address: str | None = None
-        self.plant_out_count = 0          # PLANT_OUT records received
-        self.plant_bad_frames = 0         # frames with a wrong length or CRC
-        self.plant_in_sent = 0            # PLANT_IN records written (keepalives included)
-        self.plant_in_coalesced = 0       # PLANT_IN replaced by a newer one before it was written
-        self._pending_in: bytes | None = None
         self.paused = False
         self._paused_at = 0.0
-        self._latest_at = 0.0
         self._qmp_path = ""
         self._qmp_sock: socket.socket | None = None
         self._qmp_file = None
         self._slave_fd: int | None = None
         self._sock_path = ""
         self._sockdir: str | None = None
-        self._send_lock = threading.Lock()
-        self._lock = threading.Lock()
-        self._latest: PlantOut | None = None
-        self._fresh = False
-        self._last_in: bytes | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
     # ---- lifecycle hooks (mcu_process.McuProcess) -------------------------------------------
 
@@ -167,8 +124,7 @@ class QemuMcu(McuProcess):
         self._read_banner(self._pty_line, "pty from QEMU")
         self._attach_uart()
         self._connect_plant(self._sock_path)
-        self._thread = threading.Thread(target=self._plant_loop, name="qemu-plant", daemon=True)
-        self._thread.start()
+        self._start_plant()
 
     def _pty_line(self, line: str) -> bool:
         m = _PTY_LINE.search(line)
@@ -207,14 +163,11 @@ class QemuMcu(McuProcess):
 
     def _before_end(self) -> None:
         """The plant thread and the QMP socket go before QEMU does."""
-        self._stop.set()
+        self._stop_plant_thread()
         if self._qmp_sock is not None:
             self._qmp_file.close()
             self._qmp_sock.close()
             self._qmp_sock = self._qmp_file = None
-        if self._thread is not None:
-            self._thread.join(5.0)
-            self._thread = None
 
     def _after_end(self) -> None:
         """The pty slave, the link symlink (if still ours, as udev on unplug), the socket dir."""
@@ -242,11 +195,6 @@ class QemuMcu(McuProcess):
     def resume(self) -> None:
         self._qmp("cont")
         self.paused = False
-
-    def last_tick_us(self) -> int | None:
-        """The MCU clock of the newest PLANT_OUT (its last control tick), or None before the first."""
-        with self._lock:
-            return None if self._latest is None else self._latest.time_us
 
     def clock_us(self) -> int | None:
         """The MCU's clock now, estimated from the newest PLANT_OUT (its tick time) plus the wall time
@@ -280,62 +228,21 @@ class QemuMcu(McuProcess):
             if "error" in reply or not reply:
                 raise McuError("QMP %s failed: %r" % (command, reply))
 
-    # ---- plant port -----------------------------------------------------------------------
+    # ---- the plant stream: USART2's unix socket (plant_port.FramedPlantMcu) ------------------
 
-    def step(self, time_us: int, enc_a: int, enc_b: int, battery_mv: int = 12000,
-             link_rx_total: int = 0) -> PlantOut:
-        raise McuError("QEMU runs in realtime only: use send_plant()/latest(), not step()")
+    def _plant_fd(self) -> int | None:
+        return None if self._sock is None else self._sock.fileno()
 
-    def send_plant(self, enc_a: int, enc_b: int, battery_mv: int = 12000, time_us: int | None = None,
-                   hold_ms: int = 0) -> None:
-        """Update the encoder counts and battery voltage the MCU reads (repeated as a keepalive).
+    def _plant_recv(self, timeout_s: float) -> bytes | None:
+        sock = self._sock
+        if sock.gettimeout() != timeout_s:
+            sock.settimeout(timeout_s)       # (sends then wait as long: a stalled guest shows)
+        try:
+            return sock.recv(65536) or None
+        except socket.timeout:
+            return b""
 
-        `time_us` is when the counts were true, on any clock that runs at the MCU's rate (the firmware
-        estimates the offset): the simulator's time in the MCU's clock, or by default the wall clock
-        (right for a plant integrated in wall time). `hold_ms` != 0 lets the MCU's clock run up to
-        that millisecond and stop there until a later record moves it on (docs/qemu.md)."""
-        if self._sock is None:
-            raise McuError("QEMU MCU not started")
-        t_us = time.monotonic_ns() // 1000 if time_us is None else time_us
-        frame = plant_frame(PLANT_IN_QEMU.pack(PLANT_STEP, enc_a, enc_b, battery_mv, t_us, 0, hold_ms))
-        with self._send_lock:
-            self._last_in = frame
-            if self._pending_in is not None:
-                self.plant_in_coalesced += 1
-            self._pending_in = frame
-            self._flush_in()
-
-    def stop_plant(self) -> None:
-        """Stop sending PLANT_IN (the keepalive too): a simulator that went silent."""
-        with self._send_lock:
-            self._last_in = None
-            self._pending_in = None
-
-    def _queued(self) -> int:
-        """Bytes written to the plant socket that QEMU has not read yet."""
-        assert self._sock is not None
-        buf = array.array("i", [0])
-        fcntl.ioctl(self._sock.fileno(), termios.TIOCOUTQ, buf)
-        return buf[0]
-
-    def _flush_in(self, keepalive: bool = False) -> None:
-        """Write the pending PLANT_IN (or, for a keepalive, the last one) if QEMU took the previous."""
-        frame = self._pending_in or (self._last_in if keepalive else None)
-        if frame is None or self._queued() > 0:
-            return
-        self._pending_in = None
-        self.plant_in_sent += 1
-        self._send(frame)
-
-    def latest(self) -> PlantOut | None:
-        """The newest PLANT_OUT received since the last call, or None if none arrived."""
-        with self._lock:
-            if not self._fresh:
-                return None
-            self._fresh = False
-            return self._latest
-
-    def _send(self, frame: bytes) -> None:
+    def _plant_send(self, frame: bytes) -> None:
         assert self._sock is not None
         try:
             self._sock.sendall(frame)
@@ -343,49 +250,3 @@ class QemuMcu(McuProcess):
             raise McuError("QEMU's plant port does not take input (guest stalled?)") from None
         except OSError as exc:
             raise McuError("plant port: %s; stderr: %s" % (exc, self.stderr_text())) from exc
-
-    def _plant_loop(self) -> None:
-        """Read PLANT_OUT records as they come; repeat the last PLANT_IN every keepalive_s."""
-        assert self._sock is not None
-        sock = self._sock
-        pending = b""
-        next_keepalive = time.monotonic() + self.keepalive_s
-        sock.settimeout(0.002)
-        while not self._stop.is_set():
-            try:
-                chunk = sock.recv(65536)
-                if not chunk:
-                    return                     # QEMU went away
-                pending += chunk
-            except socket.timeout:
-                pass
-            except OSError:
-                return
-            if b"\x00" in pending:
-                *frames, pending = pending.split(b"\x00")
-                newest = None
-                bad = 0
-                for enc in frames:
-                    rec = plant_unframe(enc, PLANT_OUT.size) if enc else None
-                    if rec is None or rec[0] != PLANT_OUTPUTS:
-                        bad += enc != b""
-                        continue
-                    newest = rec
-                    self.plant_out_count += 1
-                self.plant_bad_frames += bad
-                if newest is not None:
-                    kind, state, faults, out_a, out_b, _flags, t = PLANT_OUT.unpack(newest)
-                    with self._lock:
-                        self._latest = PlantOut(state=state, faults=faults, out_a=out_a, out_b=out_b,
-                                                time_us=t)
-                        self._latest_at = time.monotonic()
-                        self._fresh = True
-            now = time.monotonic()
-            keepalive = now >= next_keepalive
-            if keepalive:
-                next_keepalive = now + self.keepalive_s
-            with self._send_lock:
-                try:
-                    self._flush_in(keepalive)
-                except (McuError, OSError):
-                    return
