@@ -1,7 +1,8 @@
 """The full HIL run on the QEMU tier (`hil_sim run --mcu qemu`): the small course closed-loop with the
-vehicle program (`python -m firmware`, its own process) and the STM32F405 firmware in QEMU (realtime in 4 ms slices paced by the firmware's hold, tests/hil_sim/
-paced.py), its tracking beside the host tier's (lockstep) on the same course with the same
-(default) configuration, and a link cut that the firmware's command watchdog ends. Thresholds are
+vehicle program (`python -m firmware`, its own process) and the STM32F405 firmware in QEMU (realtime
+in 4 ms slices paced by the firmware's hold, tests/hil_sim/paced.py), its tracking beside the host
+tier's (lockstep) on the same course with the same (default) configuration, and the fault kinds
+(corruption, a camera freeze, a link cut that the firmware's command watchdog ends). Thresholds are
 generous: QEMU timing is not deterministic."""
 from __future__ import annotations
 
@@ -43,12 +44,18 @@ def test_small_course_closed_loop_on_qemu_beside_host(tmp_path):
     assert qemu["rt_lag_ms_max"] < 50                  # the world kept within a few slices of the MCU
 
 
-def test_link_cut_ends_in_the_firmware_watchdog(tmp_path):
+def test_corruption_freeze_and_link_cut(tmp_path):
+    """All three fault kinds in one run: bytes corrupted throughout (CRC drops some setpoints, the
+    vehicle drives on), a camera freeze (the vehicle program faults and disarms, re-arms when frames
+    return), then a link cut that the firmware's command watchdog ends."""
     course, cfg = load_course(COURSE), _cfg()
-    rep, _ = run_once(course, cfg, "ains", 1.0, parse_faults("link_cut@3.0"), mcu="qemu", workdir=tmp_path)
-    print("\nlink cut at 3.0 s: MCU stopping after %s s, at rest %s s after the cut, faults 0x%04x"
-          % (rep["mcu_stopping_after_fault_s"], rep["rest_after_fault_s"], rep["mcu_faults_seen"]))
+    rep, _ = run_once(course, cfg, "ains", 1.0, parse_faults("corrupt=1e-3,freeze@2.0+0.3,link_cut@5.0"),
+                      mcu="qemu", workdir=tmp_path)
+    print("\nfreeze at 2.0 s: at rest %s s after it; link cut at 5.0 s: faults 0x%04x, %d bytes corrupted"
+          % (rep["rest_after_fault_s"], rep["mcu_faults_seen"], rep["link_bytes_corrupted"]))
+    assert rep["mode"] == "process"
     assert not rep["completed"] and rep["end_reason"] == "stopped"
-    assert rep["mcu_faults_seen"] & P.FAULT_COMMAND_TIMEOUT
-    assert rep["mcu_stopping_after_fault_s"] is not None and rep["mcu_stopping_after_fault_s"] < 0.5
-    assert rep["distance_m"] > 1.0                      # it was driving before the cut
+    assert rep["link_bytes_corrupted"] > 0
+    assert rep["rest_after_fault_s"] is not None and rep["rest_after_fault_s"] < 1.0   # the freeze stopped it
+    assert rep["distance_m"] > 2.7       # and it drove on after (at 1 m/s it was < 2.5 m at rest)
+    assert rep["mcu_faults_seen"] & P.FAULT_COMMAND_TIMEOUT                             # the cut
