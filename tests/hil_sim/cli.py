@@ -1,4 +1,5 @@
 """`python -m tests.hil_sim run|compare`: one closed-loop run, or every controller side by side.
+This module only parses and dispatches: the run is tests/hil_sim/rig.py, the output summary.py.
 
 run      drive a course once; progress bar on stderr, summary on stdout, report JSON and plot PNG;
          exit 0 when the course was completed, 1 when not, 2 on bad input (one line, no traceback).
@@ -6,9 +7,10 @@ compare  run every controller on one course at one speed; writes build/sim/compa
 
 Where the vehicle computer runs (`--vehicle`, docs/hil.md):
   process  the real vehicle program (`python -m firmware`) in its own process, frames and virtual
-           time through the sim bridge (firmware/hal/sim_shm.py), the real MCU host build in lockstep;
-  inproc   detector + controller + the loop's rules inside the simulator (tests/hil_sim/direct.py's
-           Computer), setpoints through firmware.hal.link to the real MCU host build in lockstep;
+           time through the sim bridge (firmware/hal/sim_shm.py), against the real MCU: the host
+           build in lockstep, QEMU or a board (`--mcu PORT --plant-port PORT2`) paced;
+  inproc   detector + controller commanded by the vehicle state machine inside the simulator
+           (tests/hil_sim/direct.py's Computer), setpoints through firmware.hal.link to the real MCU;
   direct   everything in this process, with the Python MCU model: no MCU build needed (tuning, tests).
 The default is `process` when the loop program exists, else `inproc`; the `ir` baseline has no
 camera and always runs inproc (or direct).
