@@ -208,6 +208,7 @@ class Computer:
         self.sm = VS.VehicleStateMachine(dataclasses.replace(cfg.loop, auto_arm=True),
                                          on_transition=self._on_transition)
         self.inp = VS.StepInput()
+        self.acts = 0                   # ACT_* bits the state machine asked for, until taken
         self.held_curvature = 0.0
         self.lost_frames = 0
         self.lost_events = 0
@@ -231,7 +232,7 @@ class Computer:
         inp.now, inp.new_frame, inp.found = t_us * 1000, new_frame, found
         inp.camera_ok, inp.mcu_state, inp.mcu_faults = not self.camera_fault, mcu_state, mcu_faults
         sm = self.sm
-        sm.step(inp)
+        self.acts |= sm.step(inp)
         if sm.speed_factor <= 0.0:
             return 0.0, 0.0
         if not sm.hold_curvature:
@@ -243,8 +244,8 @@ class Computer:
         if self.is_ir:
             if t % IR_SENSE_US == 0:
                 self.ctl.sense(world)         # the IR follower applies its own line-lost rule
-            if t % IR_SETPOINT_US == 0:
-                self.outbox.append((t, self.ctl.speed_m_s, self.ctl.curvature_1pm))
+            if t % IR_SETPOINT_US == 0:       # a state machine tick: arming, MCU faults
+                self.outbox.append((t, *self._tick(t, True, True, mcu_state, mcu_faults)))
         else:
             got = world.take_frame()
             if got is not None:
@@ -265,6 +266,11 @@ class Computer:
             _, sp, k = self.outbox.pop(0)
             return sp, k
         return None
+
+    def take_acts(self) -> int:
+        """The ACT_* bits (arm, disarm, clear) since the last call, for a computer with a link."""
+        acts, self.acts = self.acts, 0
+        return acts
 
     def stats(self) -> dict:
         return {"detector_lost_frames": self.lost_frames, "detector_lost_events": self.lost_events,

@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 from firmware import protocol as P
+from firmware import vehicle_state as VS
 from firmware.hal.link import open_link
 from firmware.protocol import setpoint_units
 from tests.hil_sim.direct import Computer
@@ -14,8 +15,8 @@ from tests.hil_sim.link_proxy import link_keys
 
 class InprocComputer:
     """The vehicle computer inside the simulator, talking to the real MCU through firmware.hal.link:
-    HELLO, the `[drive]` parameters, ARM, then setpoints from direct.Computer (its vehicle state
-    machine sees the MCU's state)."""
+    HELLO and the `[drive]` parameters, then direct.Computer: its vehicle state machine sees the
+    MCU's state and decides ARM, DISARM and CLEAR_FAULTS, sent here; its setpoints go out."""
 
     def __init__(self, cfg, controller: str, port: Path, world, link: str = "uart") -> None:
         self.computer = Computer(cfg, controller)
@@ -31,31 +32,29 @@ class InprocComputer:
         """Act at this millisecond; returns the link's tx byte total."""
         link, t = self.link, world.t_us
         link.poll()
-        if self.phase != "run":
-            world.armed_us = t
-            while world.take_frame() is not None:
-                pass                                      # frames before arming are not looked at
+        if mcu_state != P.STATE_ARMED and world.recorder.moving_since is None:
+            world.armed_us = t                            # the world's start timer counts from arming
         if self.phase == "hello":
-            if link.hello_count:
+            while world.take_frame() is not None:
+                pass                                      # frames before the boot are not looked at
+            if link.hello_count:                          # booted: the [drive] parameters, then run
                 for pid, value in P.params_from_drive(self.cfg.drive):
                     link.param_set(pid, value)
-                self.phase, self.next_us = "params", t + 50_000
+                self.phase = "run"
             elif t >= self.next_us:
                 link.hello_request()
                 self.next_us = t + 100_000
-        elif self.phase == "params" and t >= self.next_us:
+            return link.counters.tx_bytes
+        sp = self.computer.step(world, mcu_state, link.telemetry.faults)
+        act = self.computer.take_acts()                   # what the state machine decided, as
+        if act & VS.ACT_DISARM:                           # mcu_session.act sends it
+            link.disarm()
+        if act & VS.ACT_CLEAR:
+            link.clear_faults()
+        if act & VS.ACT_ARM:
             link.arm()
-            self.phase, self.next_us = "arming", t + 200_000
-        elif self.phase == "arming":
-            if mcu_state == P.STATE_ARMED:
-                self.phase = "run"
-            elif t >= self.next_us:
-                link.arm()
-                self.next_us = t + 200_000
-        elif self.phase == "run":
-            sp = self.computer.step(world, mcu_state, link.telemetry.faults)
-            if sp is not None:
-                link.send_setpoint(*setpoint_units(*sp))
+        if sp is not None:
+            link.send_setpoint(*setpoint_units(*sp))
         return link.counters.tx_bytes
 
     def stats(self) -> dict:
