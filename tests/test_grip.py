@@ -42,17 +42,15 @@ def test_plan_limit_beyond_the_view_holds_like_a_curve():
     assert plan.speed_at(0.0, 5.0) == TOP         # nothing known: only the top speed
 
 
-def drive(course, speed=TOP, monkeypatch=None):
+def drive(course, speed=TOP):
     """One direct-mode run of `grip`; (report, world)."""
-    if "grip" not in direct.CONTROLLERS:          # until the simulator lists it (tests/hil_sim/direct.py)
-        monkeypatch.setattr(direct, "CONTROLLERS", direct.CONTROLLERS + ("grip",))
     cfg = replace(load_config(), "loop", speed_m_s=speed)
     rep, world = direct.run_direct(course, cfg, "grip", parse_faults(""))
     rep.update(floor_fields(course, cfg.drive, GRIP, rep))
     return rep, world
 
 
-def test_the_vehicle_reaches_a_curve_at_its_grip_speed(monkeypatch):
+def test_the_vehicle_reaches_a_curve_at_its_grip_speed():
     # 4 m of straight at the top speed, then an R 0.7 m arc: the entry must be at or below the
     # speed the arc holds, so the braking happened on the straight.
     radius = 0.7
@@ -60,7 +58,7 @@ def test_the_vehicle_reaches_a_curve_at_its_grip_speed(monkeypatch):
                            "floor": {"texture": "plain"},
                            "segments": [{"straight": 4.0}, {"arc": {"radius": radius, "angle_deg": 90}},
                                         {"straight": 1.0}]})
-    rep, world = drive(course, monkeypatch=monkeypatch)
+    rep, world = drive(course)
     assert rep["completed"] and rep["slide_s"] == 0.0, rep
     s, v = np.asarray(world.recorder.s), np.asarray(world.recorder.v)
     assert v[s < 3.0].max() > 2.0                                 # it was fast on the straight
@@ -68,8 +66,8 @@ def test_the_vehicle_reaches_a_curve_at_its_grip_speed(monkeypatch):
     assert at_entry <= math.sqrt(GRIP * radius), at_entry
 
 
-def test_no_sliding_on_the_default_course_at_the_top_speed(monkeypatch):
-    rep, _ = drive(load_course(), monkeypatch=monkeypatch)
+def test_no_sliding_on_the_default_course_at_the_top_speed():
+    rep, _ = drive(load_course())
     assert rep["completed"], rep
     assert rep["slide_s"] == 0.0 and rep["max_lat_acc_m_s2"] < GRIP, rep
     assert rep["line_lost_events"] == 0 and rep["max_cte_m"] < 0.05, rep

@@ -32,7 +32,7 @@ def test_every_controller_completes_the_small_course(small_runs, name):
 
 
 def test_ains_error_at_most_half_the_best_baseline(small_runs):
-    best = min(small_runs[n]["rms_cte_m"] for n in CONTROLLERS if n != "ains")
+    best = min(small_runs[n]["rms_cte_m"] for n in CONTROLLERS if n not in ("ains", "grip"))   # grip steers as ains
     assert small_runs["ains"]["rms_cte_m"] <= 0.5 * best, {n: r["rms_cte_m"] for n, r in small_runs.items()}
 
 

@@ -34,7 +34,7 @@ SPEED_WINDOW = 20               # mcu/control.h CTL_SPEED_WINDOW
 IR_SENSE_US = 5000              # the IR array is read at 200 Hz
 IR_SETPOINT_US = 20000          # ...and sends a setpoint at 50 Hz
 
-CONTROLLERS = ("ains", "paper", "regions", "donkey", "ir")
+CONTROLLERS = ("ains", "grip", "paper", "regions", "donkey", "ir")
 
 # MCU states (docs/protocol.md)
 DISARMED, ARMED, STOPPING, FAULT = 0, 1, 2, 3
