@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 
 from firmware.config import Config
@@ -11,8 +12,13 @@ from firmware.vision.fast import FastPipeline
 from firmware.vision.paper import PaperPipeline
 from firmware.vision.record import Detection
 from firmware.vision.roi import roi_for
+from firmware.vision.sampler import input_size, reduced_scale
 
 MODES = {"fast": FastPipeline, "paper": PaperPipeline}
+ENCODINGS = ("MJPG", "YUYV", "YU12")   # camera buffers detect_encoded takes (besides BGR frames)
+_JPEG_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+               8: cv2.IMREAD_REDUCED_COLOR_8}
+_TO_BGR = {"YUYV": cv2.COLOR_YUV2BGR_YUYV, "YU12": cv2.COLOR_YUV2BGR_I420}
 
 
 class VisionError(ValueError):
@@ -30,7 +36,7 @@ class LineDetector:
     """
 
     __slots__ = ("config", "mode", "color", "names", "_det", "_pipe", "_shape", "_ref_x", "_ref_y",
-                 "_a", "_b", "_c", "_d")
+                 "_a", "_b", "_c", "_d", "jpeg_scale", "_full", "_bgr")
 
     def __init__(self, config: Config, mode: str | None = None, color: str | None = None) -> None:
         v = config.vision
@@ -48,7 +54,11 @@ class LineDetector:
         self._c, self._d = config.steering.output_range_deg
         self._pipe = None
         self._shape = (0, 0)
-        self._build(config.camera.height, config.camera.width)
+        self._full = (config.camera.height, config.camera.width)
+        self._build(*self._full)
+        # fast mode decodes a JPEG at the scale that still gives one pixel per sample
+        self.jpeg_scale = reduced_scale(v.fast_step) if self.mode == "fast" else 1
+        self._bgr = None           # paper mode's full-size BGR frame for camera buffers
 
     def _build(self, height: int, width: int) -> None:
         roi = roi_for(self.config, width, height)
@@ -63,8 +73,54 @@ class LineDetector:
                               f"{frame_bgr.dtype}")
         if frame_bgr.shape[:2] != self._shape:
             self._build(frame_bgr.shape[0], frame_bgr.shape[1])
+        self._pipe.run(frame_bgr, self._det)
+        return self._finish()
+
+    def detect_encoded(self, data: np.ndarray, encoding: str) -> Detection:
+        """Find the line in a camera's own buffer: MJPG (JPEG bytes; bytes after its end are
+        ignored), YUYV (H×2W) or YU12 (I420, H·3/2×W, possibly at 1/2, 1/4 … of the camera
+        size). Coordinates are the camera frame's (`[camera] width × height`). Fast mode samples
+        the buffer itself (a JPEG decoded at `jpeg_scale`); paper mode converts it to a full BGR
+        frame first, as the method asks. A JPEG that does not decode is a frame with no line."""
+        if self._shape != self._full:
+            self._build(*self._full)
+        if encoding == "MJPG":
+            img = cv2.imdecode(data, _JPEG_FLAGS[self.jpeg_scale])
+            if img is None:
+                return self._nothing()
+            layout, scale = "BGR3", self._full[1] // img.shape[1]
+        elif encoding in _TO_BGR:
+            img, layout = data, encoding
+            scale = self._full[1] // input_size(encoding, data.shape)[0]
+        else:
+            raise VisionError(f"unknown camera encoding {encoding!r} (have {', '.join(ENCODINGS)})")
+        if self.mode == "fast":
+            self._pipe.run(img, self._det, layout, scale)
+        else:
+            self._pipe.run(self._to_full_bgr(img, layout), self._det)
+        return self._finish()
+
+    def _to_full_bgr(self, img: np.ndarray, layout: str) -> np.ndarray:
+        """A camera buffer as a camera-sized BGR frame (paper mode), into a kept buffer."""
+        if self._bgr is None:
+            self._bgr = np.empty(self._full + (3,), np.uint8)
+        if layout != "BGR3":
+            img = cv2.cvtColor(img, _TO_BGR[layout])
+        if img.shape[:2] != self._full:
+            return cv2.resize(img, self._full[::-1], dst=self._bgr, interpolation=cv2.INTER_LINEAR)
+        return img
+
+    def _nothing(self) -> Detection:
         det = self._det
-        self._pipe.run(frame_bgr, det)
+        det.found, det.cx, det.cy, det.area_px = False, math.nan, math.nan, 0.0
+        det.bands.fill(np.nan)
+        for res in det.profiles.values():
+            res.clear()
+        return self._finish()
+
+    def _finish(self) -> Detection:
+        """The angle and steering value of the detection the pipeline filled."""
+        det = self._det
         if det.found:
             det.angle_deg = math.degrees(math.atan2(det.cx - self._ref_x, self._ref_y - det.cy))
             det.steering = transform_range(det.angle_deg, self._a, self._b, self._c, self._d)

@@ -4,7 +4,9 @@ What it does differently, and why (figures in docs/vision.md):
 - Samples one pixel per `fast_step`×`fast_step` cell of the ROI (one `cv2.remap`, nearest) instead
   of blurring and converting the full frame: the work drops by step². The sample's place inside its
   cell is staggered — column offset = row % step, row offset = column % step — so over a few rows a
-  straight edge is sampled at every phase and the centroid has no step-sized bias.
+  straight edge is sampled at every phase and the centroid has no step-sized bias. The samples can
+  come from a BGR frame, a JPEG decoded at reduced scale, or the camera's YUYV / YUV420 bytes
+  (`sampler.py`); everything after the sample image is the same.
 - HSV conversion and `inRange` on the sampled image, into preallocated buffers. The paper's
   Gaussian blur only smooths the mask's edge; it is skipped.
 - Connected components with stats (8-connected, like the contour follower): the largest component
@@ -31,6 +33,7 @@ from firmware.config import Config
 from firmware.vision.colors import hsv_ranges
 from firmware.vision.record import Detection, ProfileResult
 from firmware.vision.roi import band_of_rows
+from firmware.vision.sampler import Sampler
 
 _AREA = cv2.CC_STAT_AREA
 _CCL = getattr(cv2, "CCL_BBDT", cv2.CCL_DEFAULT)   # the block-based labeller measured fastest here
@@ -57,12 +60,9 @@ class FastPipeline:
         self._track = track
         self._others = tuple(n for n in names if n != track)
         self._ranges = {name: hsv_ranges(v.colors[name]) for name in names}
-        # Sample (row r, column i) is ROI pixel (s*i + r % s, s*r + i % s).
-        col, row = np.arange(sw), np.arange(sh)
-        px, py = row % s, col % s                       # x phase per row, y phase per column
-        src_x = s * col[None, :] + px[:, None]
-        src_y = s * row[:, None] + py[None, :]
-        self._map = np.ascontiguousarray(np.stack([src_x, src_y], axis=2).astype(np.int16))
+        # Sample (row r, column i) is ROI pixel (s*i + r % s, s*r + i % s) (firmware/vision/sampler.py).
+        self._sampler: Sampler | None = None              # the last input's; one per layout
+        self._samplers: dict[tuple, Sampler] = {}
         self._small = np.empty((sh, sw, 3), np.uint8)
         self._hsv = np.empty((sh, sw, 3), np.uint8)
         self._mask = np.empty((sh, sw), np.uint8)
@@ -82,12 +82,7 @@ class FastPipeline:
         self._pad = np.zeros((sh + 2, sw + 2), np.uint8)      # the chosen blob, with a zero ring
         self._pad_inner = self._pad[1:-1, 1:-1]
         self._flood = np.zeros((sh + 4, sw + 4), np.uint8)    # floodFill's mask: 2 larger
-        # Per row r, sel @ [s*i + x, 1, i % s] = (Σ column part of x, count, Σ y phase); the row's
-        # own parts (x phase, s*r + y) are then added times the count.
-        self._xo = np.ascontiguousarray(np.stack([s * col + x, np.ones(sw), py], axis=1)
-                                        .astype(np.float32))
-        self._row_px = px.astype(np.float32)
-        self._row_y = (s * row + y).astype(np.float32)
+        row = np.arange(sh)
         n = v.bands
         band = band_of_rows(s * row + s // 2, h, n)      # a row's band, by the centre of its cells
         self._onehot = np.ascontiguousarray((band[None, :] == np.arange(n)[:, None])
@@ -108,11 +103,13 @@ class FastPipeline:
         self._label = 0   # the tracked component in _labels (0 = none)
         self._joined_last = False   # dashes were joined to it: the tracked blob is `_joined`
 
-    def run(self, frame: np.ndarray, det: Detection) -> None:
-        """Detect every profile in `frame` (BGR) and fill `det` (not its angle or steering)."""
-        x, y, w, h = self._roi
-        cv2.remap(frame[y:y + h, x:x + w], self._map, None, cv2.INTER_NEAREST, dst=self._small)
-        cv2.cvtColor(self._small, cv2.COLOR_BGR2HSV, dst=self._hsv)
+    def run(self, frame: np.ndarray, det: Detection, layout: str = "BGR3", scale: int = 1) -> None:
+        """Detect every profile in `frame` and fill `det` (not its angle or steering). `frame` is
+        BGR at this pipeline's frame size, or a camera buffer of `layout` at 1/`scale` of it."""
+        sampler = self._sampler
+        if sampler is None or sampler.layout != layout or sampler.shape != frame.shape:
+            sampler = self._sampler = self._sampler_for(layout, frame.shape, scale)
+        cv2.cvtColor(sampler.sample(frame, self._small), cv2.COLOR_BGR2HSV, dst=self._hsv)
         res = det.profiles[self._track]
         self._joined_last = False
         self._label = self._largest(self._track, self._mask, self._labels, res, det.bands)
@@ -228,10 +225,11 @@ class FastPipeline:
         np.copyto(self._sel32, self._sel)            # 0/255: the scale cancels in every ratio
         tmp = self._tmp
         # np.dot with out= is the allocation-free product here (np.matmul and where= are not).
-        np.dot(self._sel32, self._xo, out=self._rows)
-        np.multiply(self._r1, self._row_px, out=tmp)
+        pos = self._sampler
+        np.dot(self._sel32, pos.xo, out=self._rows)
+        np.multiply(self._r1, pos.row_px, out=tmp)
         np.add(self._r0, tmp, out=self._r0)
-        np.multiply(self._r1, self._row_y, out=tmp)
+        np.multiply(self._r1, pos.row_y, out=tmp)
         np.add(self._r2, tmp, out=self._r2)
         np.dot(self._onehot, self._rows, out=self._bandsums)
         if bands is not None:
@@ -244,6 +242,13 @@ class FastPipeline:
                 if self._b1[i] <= 0.0:
                     bands[i] = np.nan
         return np.dot(self._ones, self._bandsums, out=self._total)
+
+    def _sampler_for(self, layout: str, shape: tuple[int, ...], scale: int) -> Sampler:
+        """The sampler of one input layout and size, built once (a camera delivers one kind)."""
+        key = (layout, shape, scale)
+        if key not in self._samplers:
+            self._samplers[key] = Sampler(layout, shape, self._roi, self._step, scale)
+        return self._samplers[key]
 
     def outline(self) -> list[np.ndarray]:
         """The tracked blob's outline in full-frame pixels, at the sampling grid (allocates)."""
