@@ -104,6 +104,8 @@ class LineDetector:
         """A camera buffer as a camera-sized BGR frame (paper mode), into a kept buffer."""
         if self._bgr is None:
             self._bgr = np.empty(self._full + (3,), np.uint8)
+        if layout == "YUYV" and img.ndim == 2:          # H×2W bytes: OpenCV wants H×W×2
+            img = img.reshape(img.shape[0], -1, 2)
         if layout != "BGR3":
             img = cv2.cvtColor(img, _TO_BGR[layout])
         if img.shape[:2] != self._full:
