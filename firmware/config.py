@@ -42,7 +42,7 @@ def ordered(lo: float | None = None, hi: float | None = None) -> Any:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    backend: str = choice("v4l2", "replay", "sim")
+    backend: str = choice("v4l2", "picamera2", "replay", "sim")
     device: str = field()
     width: int = rng(16, 4096)
     height: int = rng(16, 4096)
@@ -57,6 +57,8 @@ class CameraConfig:
     replay_loop: bool = field()
     open_timeout_s: float = rng(0.0, 60.0)
     frame_timeout_ms: int = rng(10, 10000)
+    lores_scale: int = rng(1, 8)
+    lock_after_s: float = rng(0.0, 60.0)
 
 
 @dataclass(frozen=True)
@@ -399,6 +401,11 @@ def _cross_checks(cfg: Config, origin: dict, default_path: str) -> None:
     for name in v.detect:
         if name not in v.colors:
             fail("vision.detect", f"no colour profile named {name!r}")
+    if cam.backend == "picamera2":
+        s = cam.lores_scale
+        if s not in (1, 2, 4, 8) or v.fast_step % s or cam.width % (2 * s) or cam.height % (2 * s):
+            fail("camera.lores_scale", f"{s} must be 1, 2, 4 or 8, divide [vision] fast_step = "
+                                       f"{v.fast_step} and leave an even lores size")
     x, y, w, h = v.roi
     if w <= 0 or h <= 0 or x + w > cam.width or y + h > cam.height:
         fail("vision.roi", f"{list(v.roi)} does not fit a {cam.width}x{cam.height} frame")

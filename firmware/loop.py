@@ -30,6 +30,7 @@ from firmware.protocol import setpoint_units
 from firmware.scheduler import Histogram, Scheduler, Task
 from firmware.snapshot import SnapshotBuffer, fill
 from firmware.status import status_line, steady_stats
+from firmware.vision.decode import to_bgr
 
 log = logging.getLogger("ains")
 _mono = time.monotonic_ns
@@ -72,7 +73,15 @@ class VehicleLoop:
     def __init__(self, cfg: Config, parts: Parts, build_retune) -> None:
         self.cfg = cfg
         self.p = parts
-        self.frame = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8)
+        cam = parts.camera
+        self.frame = cam.frame_buffer()         # what the camera delivers: BGR or its own bytes
+        self.encoding = cam.encoding
+        self.raw = self.encoding != "BGR3"      # the detector samples the camera's bytes itself
+        # the full BGR picture, for a mission or steering law that reads pixels (raw: decoded then)
+        self.bgr = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8) if self.raw \
+            else self.frame
+        if self.raw and parts.frame_tap is not None:
+            parts.frame_tap.carry(self.encoding, self.frame)   # its readers decode, not the tick
         self.snapshots = SnapshotBuffer(cfg.vision.bands)
         self.commands = Commands(parts.sm, build_retune, self.request_stop)
         self.context = E.EventContext(cfg, parts.camera.device, parts.link.port, parts.mission)
@@ -115,11 +124,16 @@ class VehicleLoop:
         ts = p.camera.read(self.frame, now)
         found = False
         if ts:
-            det = p.detector.detect(self.frame)
             m = p.mission
+            if self.raw:
+                det = p.detector.detect_encoded(self.frame, self.encoding)
+                if m is not None or p.controller.uses_frame:
+                    to_bgr(self.frame, self.encoding, self.bgr)
+            else:
+                det = p.detector.detect(self.frame)
             if m is not None and p.sm.mode != VS.MODE_MANUAL:   # paused while hand-driven
-                m.on_frame(det, self.frame, ts, now)     # forks, markers: which line to follow
-            p.controller.update(det, self.frame, ts)
+                m.on_frame(det, self.bgr, ts, now)       # forks, markers: which line to follow
+            p.controller.update(det, self.bgr, ts)
             found = det.found
             self.frame_ns = ts
             self.frames += 1

@@ -45,13 +45,23 @@ class _Ring:
 
 
 class FrameTap(_Ring):
-    """Camera frames (H×W×3 uint8) with their capture time and the tick that used them."""
+    """Camera frames with their capture time and the tick that used them. Readers always get
+    H×W×3 BGR; a camera that delivers its own bytes (MJPG, YUYV, YU12) is stored as those bytes
+    (`carry`), and the reader's thread decodes them, so the tick never pays a full decode."""
 
-    __slots__ = ("frames",)
+    __slots__ = ("frames", "encoding", "_shape")
 
     def __init__(self, size: int, height: int, width: int) -> None:
         super().__init__(size)
         self.frames = np.zeros((size, height, width, 3), np.uint8)
+        self.encoding = "BGR3"
+        self._shape = (height, width, 3)
+
+    def carry(self, encoding: str, template: np.ndarray) -> None:
+        """Store frames of `encoding` shaped like `template` (the camera's buffer); before use."""
+        if encoding != self.encoding:
+            self.encoding = encoding
+            self.frames = np.zeros((self.size,) + template.shape, np.uint8)
 
     def offer(self, frame: np.ndarray, capture_ns: int, tick: int) -> None:
         """The loop's thread: copy a new frame in (allocation-free)."""
@@ -62,11 +72,16 @@ class FrameTap(_Ring):
         self.head += 1
 
     def read(self, i: int, dst: np.ndarray) -> bool:
-        """Copy frame i into dst; False when it is not there (not yet written, or overwritten)."""
+        """Copy frame i into dst (H×W×3 BGR); False when it is not there (not yet written, or
+        overwritten, or camera bytes that do not decode)."""
         if not self._valid(i):
             return False
-        np.copyto(dst, self.frames[i % self.size])
-        return self._valid(i)
+        if self.encoding == "BGR3":
+            np.copyto(dst, self.frames[i % self.size])
+            return self._valid(i)
+        from firmware.vision.decode import to_bgr     # readers only: the tick never decodes
+        raw = self.frames[i % self.size].copy()       # the reader's thread may allocate
+        return self._valid(i) and to_bgr(raw, self.encoding, dst)
 
 
 class SnapshotTap(_Ring):

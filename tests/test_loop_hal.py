@@ -294,7 +294,8 @@ def test_v4l2_capture_thread_triple_buffers_and_reports_a_dead_device(tmp_path):
         def _open_capture(self):
             return Paced()
 
-    cam = FileCamera(cam_cfg(backend="v4l2", device="/dev/video0"), time.monotonic_ns)
+    cam = FileCamera(cam_cfg(backend="v4l2", device="/dev/video0", pixel_format="BGR3"),  # converted
+                     time.monotonic_ns)
     cam.open()
     frame = np.zeros((48, 64, 3), np.uint8)
     values, stamps = [], []

@@ -30,6 +30,8 @@ class Controller:
 
     __slots__ = ("cfg", "speed_m_s", "curvature_1pm")
     name = "base"
+    uses_frame = False      # reads the frame's pixels (a camera sending its own bytes then costs
+                            # a full decode per frame in the tick)
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg

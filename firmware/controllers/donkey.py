@@ -22,6 +22,7 @@ class DonkeyController(Controller):
     __slots__ = ("_r0", "_r1", "_ranges", "_hsv", "_mask", "_mask2", "_cols", "_ties", "_index", "_half", "_kp", "_ki",
                  "_kd", "_speed", "_integ", "_prev_err", "_t_last", "seen", "error")
     name = "donkey"
+    uses_frame = True
 
     def __init__(self, cfg) -> None:
         super().__init__(cfg)

@@ -1,6 +1,7 @@
 """Camera HAL: the base class owns the shared rules, a backend overrides `_open/_grab/_close`.
 
     cam = open_camera(cfg.camera)           # backend by name, imported only when used; opened
+    frame = cam.frame_buffer()              # a buffer for what this backend delivers (`encoding`)
     ts = cam.grab_into(frame)               # newest frame copied into the caller's buffer, or 0
     ts = cam.read(frame, now)               # the same, under the loop's rules: a failure or
                                             # frame_timeout_ms without a frame closes it, and it
@@ -8,8 +9,11 @@
     cam.wait_frame(timeout_ns)              # camera pacing: block until a new frame is ready
     cam.close()                             # safe twice
 
-Backends: `v4l2` (a real camera through OpenCV), `replay` (a video file or a folder of images),
-`sim` (frames from the HIL simulator through shared memory). Every failure is a `CameraError` whose
+Backends: `v4l2` (a USB camera through OpenCV), `picamera2` (a Raspberry Pi camera module's ISP
+`lores` stream), `replay` (a video file or a folder of images), `sim` (frames from the HIL simulator
+through shared memory). A backend delivers BGR frames (`encoding` "BGR3") or the camera's own bytes
+("MJPG", "YUYV", "YU12"), which the detector reads without a full-frame conversion
+(`LineDetector.detect_encoded`, docs/vision.md). Every failure is a `CameraError` whose
 message names the backend and the device, raised `from` the backend's own error.
 """
 from __future__ import annotations
@@ -26,6 +30,7 @@ from firmware.events import (EV_CAMERA_ERROR, EV_CAMERA_LOST, EV_CAMERA_REOPENED
 
 BACKENDS = {
     "v4l2": ("firmware.hal.camera_v4l2", "V4l2Camera"),
+    "picamera2": ("firmware.hal.camera_picamera2", "Picamera2Camera"),
     "replay": ("firmware.hal.camera_replay", "ReplayCamera"),
     "sim": ("firmware.hal.camera_sim", "SimCamera"),
 }
@@ -50,6 +55,7 @@ class Camera:
     """
 
     backend = "base"
+    encoding = "BGR3"      # what _grab writes: BGR3 (H×W×3), MJPG, YUYV (H×2W) or YU12 (I420)
 
     def __init__(self, cfg: CameraConfig, now_ns: Callable[[], int] = time.monotonic_ns) -> None:
         self.cfg = cfg
@@ -85,8 +91,12 @@ class Camera:
         self.is_open = True
         self.opens += 1
 
+    def frame_buffer(self) -> np.ndarray:
+        """A zeroed buffer `grab_into` fills: H×W×3 BGR here, a backend's own layout otherwise."""
+        return np.zeros((self.height, self.width, 3), np.uint8)
+
     def grab_into(self, frame: np.ndarray) -> int:
-        """Copy the newest frame into `frame` (H×W×3 uint8); capture time ns, or 0 if none is new."""
+        """Copy the newest frame into `frame` (from `frame_buffer`); capture time ns, or 0."""
         if not self.is_open:
             return 0
         ts = self._grab(frame)

@@ -10,15 +10,14 @@ from firmware.config import Config
 from firmware.steering_map import transform_range
 from firmware.vision.fast import FastPipeline
 from firmware.vision.paper import PaperPipeline
+from firmware.vision.decode import ENCODINGS, to_bgr
 from firmware.vision.record import Detection
 from firmware.vision.roi import roi_for
 from firmware.vision.sampler import input_size, reduced_scale
 
 MODES = {"fast": FastPipeline, "paper": PaperPipeline}
-ENCODINGS = ("MJPG", "YUYV", "YU12")   # camera buffers detect_encoded takes (besides BGR frames)
 _JPEG_FLAGS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                8: cv2.IMREAD_REDUCED_COLOR_8}
-_TO_BGR = {"YUYV": cv2.COLOR_YUV2BGR_YUYV, "YU12": cv2.COLOR_YUV2BGR_I420}
 
 
 class VisionError(ValueError):
@@ -84,33 +83,25 @@ class LineDetector:
         frame first, as the method asks. A JPEG that does not decode is a frame with no line."""
         if self._shape != self._full:
             self._build(*self._full)
+        if encoding not in ENCODINGS:
+            raise VisionError(f"unknown camera encoding {encoding!r} (have {', '.join(ENCODINGS)})")
+        if self.mode != "fast":
+            if self._bgr is None:
+                self._bgr = np.empty(self._full + (3,), np.uint8)
+            if not to_bgr(data, encoding, self._bgr):
+                return self._nothing()
+            self._pipe.run(self._bgr, self._det)
+            return self._finish()
         if encoding == "MJPG":
             img = cv2.imdecode(data, _JPEG_FLAGS[self.jpeg_scale])
             if img is None:
                 return self._nothing()
             layout, scale = "BGR3", self._full[1] // img.shape[1]
-        elif encoding in _TO_BGR:
+        else:
             img, layout = data, encoding
             scale = self._full[1] // input_size(encoding, data.shape)[0]
-        else:
-            raise VisionError(f"unknown camera encoding {encoding!r} (have {', '.join(ENCODINGS)})")
-        if self.mode == "fast":
-            self._pipe.run(img, self._det, layout, scale)
-        else:
-            self._pipe.run(self._to_full_bgr(img, layout), self._det)
+        self._pipe.run(img, self._det, layout, scale)
         return self._finish()
-
-    def _to_full_bgr(self, img: np.ndarray, layout: str) -> np.ndarray:
-        """A camera buffer as a camera-sized BGR frame (paper mode), into a kept buffer."""
-        if self._bgr is None:
-            self._bgr = np.empty(self._full + (3,), np.uint8)
-        if layout == "YUYV" and img.ndim == 2:          # H×2W bytes: OpenCV wants H×W×2
-            img = img.reshape(img.shape[0], -1, 2)
-        if layout != "BGR3":
-            img = cv2.cvtColor(img, _TO_BGR[layout])
-        if img.shape[:2] != self._full:
-            return cv2.resize(img, self._full[::-1], dst=self._bgr, interpolation=cv2.INTER_LINEAR)
-        return img
 
     def _nothing(self) -> Detection:
         det = self._det
