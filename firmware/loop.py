@@ -121,19 +121,24 @@ class VehicleLoop:
             self._reset_stats()
         p = self.p
         t0 = _mono()
-        ts = p.camera.read(self.frame, now)
+        tap = p.frame_tap
+        # With a frame reader the camera writes straight into the tap's next slot: no copy after.
+        frame = tap.slot() if tap is not None else self.frame
+        ts = p.camera.read(frame, now)
         found = False
         if ts:
             m = p.mission
+            bgr = frame
             if self.raw:
-                det = p.detector.detect_encoded(self.frame, self.encoding)
+                det = p.detector.detect_encoded(frame, self.encoding)
+                bgr = self.bgr
                 if m is not None or p.controller.uses_frame:
-                    to_bgr(self.frame, self.encoding, self.bgr)
+                    to_bgr(frame, self.encoding, bgr)
             else:
-                det = p.detector.detect(self.frame)
+                det = p.detector.detect(frame)
             if m is not None and p.sm.mode != VS.MODE_MANUAL:   # paused while hand-driven
-                m.on_frame(det, self.bgr, ts, now)       # forks, markers: which line to follow
-            p.controller.update(det, self.bgr, ts)
+                m.on_frame(det, bgr, ts, now)            # forks, markers: which line to follow
+            p.controller.update(det, bgr, ts)
             found = det.found
             self.frame_ns = ts
             self.frames += 1
@@ -163,8 +168,8 @@ class VehicleLoop:
         self.snapshots.publish()
         if p.snapshot_tap is not None:
             p.snapshot_tap.push(snap)
-        if ts and p.frame_tap is not None:      # after the setpoint went: off frame-to-wire
-            p.frame_tap.offer(self.frame, ts, snap.seq)
+        if ts and tap is not None:              # the frame in its slot is whole: readers may take it
+            tap.commit(ts, snap.seq)
         p.notifier.watchdog()
 
     def _mission_tick(self, now: int, tel) -> None:

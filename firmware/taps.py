@@ -7,7 +7,8 @@ allocation, never waiting); a reader copies slot `i` out into its own buffer and
 loop overwrote it meanwhile (then it was dropped: the reader fell more than `size - 1` behind).
 
     tap = FrameTap(8, 480, 640)          # built by the composition root when a reader wants frames
-    tap.offer(frame, capture_ns, tick)   # the tick, on each new frame
+    tap.offer(frame, capture_ns, tick)   # the tick, on each new frame (a copy), or in place:
+    buf = tap.slot(); ...; tap.commit(capture_ns, tick)   # capture into the slot, then publish it
     i = tap.head - 1                     # any thread: the newest index
     ok = tap.read(i, mine)               # False: slot i was overwritten (or not written yet)
 """
@@ -65,8 +66,17 @@ class FrameTap(_Ring):
 
     def offer(self, frame: np.ndarray, capture_ns: int, tick: int) -> None:
         """The loop's thread: copy a new frame in (allocation-free)."""
+        np.copyto(self.slot(), frame)
+        self.commit(capture_ns, tick)
+
+    def slot(self) -> np.ndarray:
+        """The loop's thread: the slot the next frame goes to, to capture into in place (no copy);
+        no reader sees it before `commit` (its previous item is already out of the ring)."""
+        return self.frames[self.head % self.size]
+
+    def commit(self, capture_ns: int, tick: int) -> None:
+        """The loop's thread: the frame in `slot()` is whole; readers may take it."""
         k = self.head % self.size
-        np.copyto(self.frames[k], frame)
         self.times[k] = capture_ns
         self.ticks[k] = tick
         self.head += 1
