@@ -31,11 +31,21 @@ class StartError(Exception):
     """A start-up problem the user must fix; one line, exit 1."""
 
 
-def warm_up(detector, controller, blank: np.ndarray) -> None:
-    """Run a new detector and controller on a blank frame, so their lazy buffers exist before the
-    first tick uses them; the controller then forgets that history."""
+def warm_up(detector, controller, blank: np.ndarray, camera=None) -> None:
+    """Run a new detector and controller on a blank frame (and on a blank buffer of what `camera`
+    delivers, when that is its own bytes), so their lazy buffers exist before the first tick uses
+    them; the controller then forgets that history."""
+    raw = None
+    if camera is not None and camera.encoding != "BGR3":
+        raw = camera.frame_buffer()
+        if camera.encoding == "MJPG":         # a decodable frame, so the sampler gets built
+            import cv2
+            jpeg = cv2.imencode(".jpg", blank)[1].ravel()
+            raw[:jpeg.size] = jpeg
     for _ in range(3):
         controller.update(detector.detect(blank), blank, 0)
+        if raw is not None:
+            controller.update(detector.detect_encoded(raw, camera.encoding), blank, 0)
     controller.reset()
 
 
@@ -96,7 +106,8 @@ def _open_parts(cfg: Config, opened: list, notifier):
         pacer = SimPacer(bridge, lambda: link.counters.tx_bytes)
     else:
         pacer = Pacer()
-    warm_up(detector, controller, np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8))
+    warm_up(detector, controller, np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8),
+            camera)
     session = McuSession(cfg, link, events, pacer, notifier, clock)
     return Parts(clock=clock, camera=camera, link=link, session=session, detector=detector,
                  controller=controller, sm=VS.VehicleStateMachine(cfg.loop), events=events,
