@@ -151,9 +151,19 @@ def _open_link(cfg: Config, rep: Report, hello_timeout_s: float):
     return link
 
 
+def _as_bgr(frame: np.ndarray, encoding: str, cfg: Config) -> np.ndarray:
+    """The last frame as BGR (a camera's own bytes decoded), for its size and mean level."""
+    if encoding == "BGR3":
+        return frame
+    from firmware.vision.decode import to_bgr
+    bgr = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8)
+    to_bgr(frame, encoding, bgr)
+    return bgr
+
+
 def _watch(cam, link, cfg: Config, seconds: float, rep: Report) -> None:
     """Grab frames and poll telemetry side by side for `seconds`; report rates and counters."""
-    frame = np.empty((cfg.camera.height, cfg.camera.width, 3), np.uint8)
+    frame = cam.frame_buffer() if cam is not None else None   # BGR, or the camera's own bytes
     frames, first, last = 0, 0, 0
     t0_telem = link.telemetry_count if link else 0
     start = time.monotonic_ns()
@@ -175,10 +185,11 @@ def _watch(cam, link, cfg: Config, seconds: float, rep: Report) -> None:
             rep.fail("frames", f"{cam.label}: opened but delivered no frame in {elapsed:.1f} s")
         else:
             fps = (frames - 1) / ((last - first) / 1e9) if frames > 1 and last > first else 0.0
-            mean = float(frame.mean())
+            bgr = _as_bgr(frame, cam.encoding, cfg)
+            what = "" if cam.encoding == "BGR3" else f" as {cam.encoding} bytes"
             rep.ok("frames", f"{frames} frames in {elapsed:.1f} s: {fps:.1f} fps achieved "
-                             f"(asked {cfg.camera.fps}), {frame.shape[1]}x{frame.shape[0]}, "
-                             f"mean level {mean:.0f}/255")
+                             f"(asked {cfg.camera.fps}){what}, {bgr.shape[1]}x{bgr.shape[0]}, "
+                             f"mean level {float(bgr.mean()):.0f}/255")
     if link is not None:
         n = link.telemetry_count - t0_telem
         t = link.telemetry
