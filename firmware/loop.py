@@ -30,6 +30,7 @@ from firmware.protocol import setpoint_units
 from firmware.scheduler import Histogram, Scheduler, Task
 from firmware.snapshot import SnapshotBuffer, fill
 from firmware.status import status_line, steady_stats
+from firmware.vision.decode import to_bgr
 
 log = logging.getLogger("ains")
 _mono = time.monotonic_ns
@@ -72,7 +73,15 @@ class VehicleLoop:
     def __init__(self, cfg: Config, parts: Parts, build_retune) -> None:
         self.cfg = cfg
         self.p = parts
-        self.frame = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8)
+        cam = parts.camera
+        self.frame = cam.frame_buffer()         # what the camera delivers: BGR or its own bytes
+        self.encoding = cam.encoding
+        self.raw = self.encoding != "BGR3"      # the detector samples the camera's bytes itself
+        # the full BGR picture, for a mission or steering law that reads pixels (raw: decoded then)
+        self.bgr = np.zeros((cfg.camera.height, cfg.camera.width, 3), np.uint8) if self.raw \
+            else self.frame
+        if self.raw and parts.frame_tap is not None:
+            parts.frame_tap.carry(self.encoding, self.frame)   # its readers decode, not the tick
         self.snapshots = SnapshotBuffer(cfg.vision.bands)
         self.commands = Commands(parts.sm, build_retune, self.request_stop)
         self.context = E.EventContext(cfg, parts.camera.device, parts.link.port, parts.mission)
@@ -112,14 +121,24 @@ class VehicleLoop:
             self._reset_stats()
         p = self.p
         t0 = _mono()
-        ts = p.camera.read(self.frame, now)
+        tap = p.frame_tap
+        # With a frame reader the camera writes straight into the tap's next slot: no copy after.
+        frame = tap.slot() if tap is not None else self.frame
+        ts = p.camera.read(frame, now)
         found = False
         if ts:
-            det = p.detector.detect(self.frame)
             m = p.mission
+            bgr = frame
+            if self.raw:
+                det = p.detector.detect_encoded(frame, self.encoding)
+                bgr = self.bgr
+                if m is not None or p.controller.uses_frame:
+                    to_bgr(frame, self.encoding, bgr)
+            else:
+                det = p.detector.detect(frame)
             if m is not None and p.sm.mode != VS.MODE_MANUAL:   # paused while hand-driven
-                m.on_frame(det, self.frame, ts, now)     # forks, markers: which line to follow
-            p.controller.update(det, self.frame, ts)
+                m.on_frame(det, bgr, ts, now)            # forks, markers: which line to follow
+            p.controller.update(det, bgr, ts)
             found = det.found
             self.frame_ns = ts
             self.frames += 1
@@ -149,8 +168,8 @@ class VehicleLoop:
         self.snapshots.publish()
         if p.snapshot_tap is not None:
             p.snapshot_tap.push(snap)
-        if ts and p.frame_tap is not None:      # after the setpoint went: off frame-to-wire
-            p.frame_tap.offer(self.frame, ts, snap.seq)
+        if ts and tap is not None:              # the frame in its slot is whole: readers may take it
+            tap.commit(ts, snap.seq)
         p.notifier.watchdog()
 
     def _mission_tick(self, now: int, tel) -> None:

@@ -7,7 +7,8 @@ allocation, never waiting); a reader copies slot `i` out into its own buffer and
 loop overwrote it meanwhile (then it was dropped: the reader fell more than `size - 1` behind).
 
     tap = FrameTap(8, 480, 640)          # built by the composition root when a reader wants frames
-    tap.offer(frame, capture_ns, tick)   # the tick, on each new frame
+    tap.offer(frame, capture_ns, tick)   # the tick, on each new frame (a copy), or in place:
+    buf = tap.slot(); ...; tap.commit(capture_ns, tick)   # capture into the slot, then publish it
     i = tap.head - 1                     # any thread: the newest index
     ok = tap.read(i, mine)               # False: slot i was overwritten (or not written yet)
 """
@@ -45,28 +46,52 @@ class _Ring:
 
 
 class FrameTap(_Ring):
-    """Camera frames (H×W×3 uint8) with their capture time and the tick that used them."""
+    """Camera frames with their capture time and the tick that used them. Readers always get
+    H×W×3 BGR; a camera that delivers its own bytes (MJPG, YUYV, YU12) is stored as those bytes
+    (`carry`), and the reader's thread decodes them, so the tick never pays a full decode."""
 
-    __slots__ = ("frames",)
+    __slots__ = ("frames", "encoding", "_shape")
 
     def __init__(self, size: int, height: int, width: int) -> None:
         super().__init__(size)
         self.frames = np.zeros((size, height, width, 3), np.uint8)
+        self.encoding = "BGR3"
+        self._shape = (height, width, 3)
+
+    def carry(self, encoding: str, template: np.ndarray) -> None:
+        """Store frames of `encoding` shaped like `template` (the camera's buffer); before use."""
+        if encoding != self.encoding:
+            self.encoding = encoding
+            self.frames = np.zeros((self.size,) + template.shape, np.uint8)
 
     def offer(self, frame: np.ndarray, capture_ns: int, tick: int) -> None:
         """The loop's thread: copy a new frame in (allocation-free)."""
+        np.copyto(self.slot(), frame)
+        self.commit(capture_ns, tick)
+
+    def slot(self) -> np.ndarray:
+        """The loop's thread: the slot the next frame goes to, to capture into in place (no copy);
+        no reader sees it before `commit` (its previous item is already out of the ring)."""
+        return self.frames[self.head % self.size]
+
+    def commit(self, capture_ns: int, tick: int) -> None:
+        """The loop's thread: the frame in `slot()` is whole; readers may take it."""
         k = self.head % self.size
-        np.copyto(self.frames[k], frame)
         self.times[k] = capture_ns
         self.ticks[k] = tick
         self.head += 1
 
     def read(self, i: int, dst: np.ndarray) -> bool:
-        """Copy frame i into dst; False when it is not there (not yet written, or overwritten)."""
+        """Copy frame i into dst (H×W×3 BGR); False when it is not there (not yet written, or
+        overwritten, or camera bytes that do not decode)."""
         if not self._valid(i):
             return False
-        np.copyto(dst, self.frames[i % self.size])
-        return self._valid(i)
+        if self.encoding == "BGR3":
+            np.copyto(dst, self.frames[i % self.size])
+            return self._valid(i)
+        from firmware.vision.decode import to_bgr     # readers only: the tick never decodes
+        raw = self.frames[i % self.size].copy()       # the reader's thread may allocate
+        return self._valid(i) and to_bgr(raw, self.encoding, dst)
 
 
 class SnapshotTap(_Ring):
