@@ -152,6 +152,39 @@ def test_sim_bridge_frames_ticks_and_tick_done(tmp_path):
         SimBridge.attach(path, 0.05)
 
 
+def test_sim_bridge_wakes_a_sleeping_peer_in_another_process():
+    """The loop side sleeps on the tick word (a futex on Linux); a store + wake from another process
+    ends the sleep, the done/blocked answer reaches the simulator's sleeping wait the same way."""
+    from firmware.hal import shm_wait
+    assert shm_wait.available() == (sys.platform == "linux")
+    path = f"/dev/shm/ains-test-wake-{os.getpid()}"
+    code = textwrap.dedent(f"""
+        import sys; sys.path.insert(0, {REPO!r})
+        from firmware.hal.sim_shm import SimBridge
+        b = SimBridge.attach({path!r}, 2.0)
+        seq = b.wait_tick(20.0)                  # asleep until the simulator publishes
+        b.set_blocked(True, 7)
+        b.set_blocked(False, 7)
+        b.post_tick_done(seq, 42)
+        print(seq, flush=True)
+    """)
+    with SimBridge.create(path, 32, 24) as sim:
+        loop = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        try:
+            sim.wait_loop_attached(20.0)
+            seq = sim.advance(1000)
+            got = None
+            while got is not True:               # False while blocked, True once done
+                got = sim.wait_done_or_blocked(seq, 20.0)
+                assert got is not None, "no answer from the loop side"
+            assert sim.tx_bytes_total == 42
+            assert loop.stdout.readline().strip() == str(seq)
+            assert sim.wait_done_or_blocked(seq + 1, 0.01) is None      # nothing more: a timeout
+        finally:
+            loop.kill()
+            loop.wait()
+
+
 def test_sim_bridge_notices_a_dead_peer_and_a_closed_simulator(tmp_path):
     path = f"/dev/shm/ains-test-peer-{os.getpid()}"
     code = textwrap.dedent(f"""

@@ -20,8 +20,10 @@ While the loop is in a blocking exchange with the MCU (BOOT: HELLO and PARAM_SET
 without publishing, or the exchange cannot finish. `loop_state` mirrors the vehicle state code.
 
 The frame is written under a seqlock (W_WSEQ odd while writing) so a reader in realtime mode never
-takes a torn frame. Stores are plain numpy stores: fine on x86 (TSO), where HIL runs. Either side
-dying is noticed by pid checks and timeouts and raised as `SimBridgeError`.
+takes a torn frame. Stores are plain numpy stores: fine on x86 (TSO), where HIL runs. A waiting side
+sleeps on the word it waits for (W_TICK_SEQ, W_TICK_DONE) and the other side wakes it after its store
+(firmware/hal/shm_wait.py: a futex on Linux), so a tick's hand-over costs microseconds, not a polling
+period. Either side dying is noticed by pid checks and timeouts and raised as `SimBridgeError`.
 """
 from __future__ import annotations
 
@@ -33,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware.hal.pacer import PacerError
+from firmware.hal.shm_wait import WordWaiter
 
 MAGIC = 0x314D4853_534E4941      # "AINSSHM1" little-endian
 HEADER_WORDS = 16
@@ -59,7 +62,8 @@ F_SIM_CLOSED = 1    # the simulator closed the bridge: no more ticks
 F_LOOP_BLOCKED = 2  # the loop is in a blocking MCU exchange: keep stepping the MCU
 F_LOOP_CLOSED = 4   # the loop detached
 
-_POLL_S = 0.0002    # spin+sleep granularity of the blocking waits
+_SPIN = 20          # checks before a wait goes to sleep on the word
+_SLICE_S = 0.05     # a sleeping wait wakes this often to check the peer and its deadline
 
 
 class SimBridgeError(PacerError):
@@ -82,7 +86,7 @@ class SimBridge:
     """One mapped block. Use `create()` on the simulator side, `attach()` on the loop side."""
 
     __slots__ = ("path", "width", "height", "_mm", "_fd", "_h", "_frame", "_owner", "_last_tick",
-                 "_last_frame", "_closed")
+                 "_last_frame", "_closed", "_waiter", "_addr")
 
     def __init__(self, path: str, fd: int, mm: mmap.mmap, owner: bool) -> None:
         self.path = path
@@ -97,6 +101,8 @@ class SimBridge:
         self._last_tick = 0
         self._last_frame = 0
         self._closed = False
+        self._waiter = WordWaiter()
+        self._addr = self._h.ctypes.data          # word i is at _addr + 8 * i (its low half first)
 
     # ---- simulator side ----------------------------------------------------------------------
 
@@ -137,24 +143,39 @@ class SimBridge:
         h[W_VIRTUAL_NS] = now_ns
         seq = int(h[W_TICK_SEQ]) + 1
         h[W_TICK_SEQ] = seq
+        self._wake(W_TICK_SEQ)
         return seq
 
     def wait_tick_done(self, seq: int, timeout_s: float = 5.0) -> int:
         """Wait until the loop finished tick `seq`; returns its link tx_bytes total."""
+        deadline = time.monotonic() + timeout_s
+        while self.wait_done_or_blocked(seq, deadline - time.monotonic(), blocked_ends=False) is None:
+            if time.monotonic() > deadline:
+                raise SimBridgeError(f"sim bridge {self.path}: the loop did not finish tick "
+                                     f"{seq} within {timeout_s:g} s (last done "
+                                     f"{int(self._h[W_TICK_DONE])})")
+        return int(self._h[W_TX_BYTES])
+
+    def wait_done_or_blocked(self, seq: int, timeout_s: float, blocked_ends: bool = True) -> bool | None:
+        """Sleep until the loop finished tick `seq` (True), is in a blocking MCU exchange (False,
+        when `blocked_ends`), or timeout_s passed (None). Raises SimBridgeError if the loop died."""
         h = self._h
         deadline = time.monotonic() + timeout_s
         n = 0
-        while int(h[W_TICK_DONE]) < seq:
+        while True:
+            done = int(h[W_TICK_DONE])
+            if done >= seq:
+                return True
+            if blocked_ends and int(h[W_FLAGS]) & F_LOOP_BLOCKED:
+                return False
             n += 1
-            if n > 50:
-                time.sleep(_POLL_S)
-                if n % 500 == 0:
-                    self._check_peer(W_LOOP_PID, "loop")
-                if time.monotonic() > deadline:
-                    raise SimBridgeError(f"sim bridge {self.path}: the loop did not finish tick "
-                                         f"{seq} within {timeout_s:g} s (last done "
-                                         f"{int(h[W_TICK_DONE])})")
-        return int(h[W_TX_BYTES])
+            if n <= _SPIN:
+                continue
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self._waiter.wait(self._addr + 8 * W_TICK_DONE, done, min(left, _SLICE_S))
+            self._check_peer(W_LOOP_PID, "loop")        # one kill(pid, 0): cheap next to the sleep
 
     def wait_loop_attached(self, timeout_s: float = 10.0) -> int:
         """Wait for a loop process to attach; returns its pid."""
@@ -248,7 +269,7 @@ class SimBridge:
         """
         h = self._h
         last = self._last_tick
-        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        deadline = time.monotonic() + timeout_s
         n = 0
         while True:
             seq = int(h[W_TICK_SEQ])
@@ -256,20 +277,22 @@ class SimBridge:
                 self._last_tick = seq
                 return seq
             n += 1
-            if n > 50:
-                if int(h[W_FLAGS]) & F_SIM_CLOSED:
-                    raise SimBridgeError(f"sim bridge {self.path}: the simulator closed it")
-                time.sleep(_POLL_S)
-                if n % 500 == 0:
-                    self._check_peer(W_SIM_PID, "simulator")
-                if time.monotonic_ns() > deadline:
-                    return 0
+            if n <= _SPIN:
+                continue
+            if int(h[W_FLAGS]) & F_SIM_CLOSED:
+                raise SimBridgeError(f"sim bridge {self.path}: the simulator closed it")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return 0
+            self._waiter.wait(self._addr + 8 * W_TICK_SEQ, last, min(left, _SLICE_S))
+            self._check_peer(W_SIM_PID, "simulator")        # one kill(pid, 0): cheap next to the sleep
 
     def post_tick_done(self, seq: int, tx_bytes_total: int) -> None:
         """Tell the simulator tick `seq` is done and how many bytes the loop has written to the MCU."""
         h = self._h
         h[W_TX_BYTES] = tx_bytes_total
         h[W_TICK_DONE] = seq
+        self._wake(W_TICK_DONE)
 
     def set_loop_state(self, state: int) -> None:
         self._h[W_LOOP_STATE] = state
@@ -279,8 +302,12 @@ class SimBridge:
         h[W_TX_BYTES] = tx_bytes_total
         flags = int(h[W_FLAGS])
         h[W_FLAGS] = (flags | F_LOOP_BLOCKED) if blocked else (flags & ~F_LOOP_BLOCKED)
+        self._wake(W_TICK_DONE)                  # a simulator waiting for the tick must step the MCU
 
     # ---- both --------------------------------------------------------------------------------
+
+    def _wake(self, word: int) -> None:
+        self._waiter.wake(self._addr + 8 * word)
 
     def _check_peer(self, word: int, name: str) -> None:
         pid = int(self._h[word])
@@ -295,6 +322,7 @@ class SimBridge:
         try:
             flags = int(self._h[W_FLAGS])
             self._h[W_FLAGS] = flags | (F_SIM_CLOSED if self._owner else F_LOOP_CLOSED)
+            self._wake(W_TICK_SEQ if self._owner else W_TICK_DONE)   # the peer must not sleep on
         except (ValueError, TypeError):
             pass
         self._h = None

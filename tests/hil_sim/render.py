@@ -33,6 +33,9 @@ _OPENCV_FROM_MODEL = np.array([[1.0, 0.0, -PIXEL_CENTRE], [0.0, 1.0, -PIXEL_CENT
 class Renderer:
     """Renders frames of one course for one camera; `render()` returns its own preallocated buffer."""
 
+    pure = True     # a frame depends only on render()'s arguments and the call order: the world may
+                    # render on its worker thread (tests/hil_sim/world.py)
+
     def __init__(self, course: Course, cam: CameraConfig, noise_sigma: float = 2.5, seed: int | None = None):
         self.course = course
         self.model = CameraModel(cam)
@@ -44,7 +47,6 @@ class Renderer:
         h, w = self.h, self.w
         self.floor_half = np.zeros((h // 2, w // 2, 3), np.uint8)
         self.aux_half = np.zeros((h // 2, w // 2, 2), np.uint8)
-        self.floor_view = np.zeros((h, w, 3), np.uint8)
         self.aux_view = np.zeros((h, w, 2), np.uint8)
         self.light = np.zeros((h, w), np.uint8)
         self.wear = np.zeros((h, w), np.uint8)
@@ -182,7 +184,9 @@ class Renderer:
         rows, cols = slice(y, y + h), slice(x, x + w)
         tape, frame = self.tape_img[rows, cols], self.frame[rows, cols]
         wt, wf = self.w_tape[rows, cols], self.w_floor[rows, cols]
-        cv2.multiply(fill[rows, cols], self.light3[rows, cols], dst=tape, scale=1.0 / LIGHT_ONE)
+        light3 = self.light3[rows, cols]
+        cv2.cvtColor(self.light[rows, cols], cv2.COLOR_GRAY2BGR, dst=light3)
+        cv2.multiply(fill[rows, cols], light3, dst=tape, scale=1.0 / LIGHT_ONE)
         if wear is not None:
             cv2.multiply(mask[rows, cols], wear[rows, cols], dst=wt, scale=1.0 / (255.0 * 255.0), dtype=cv2.CV_32F)
         else:
@@ -205,7 +209,8 @@ class Renderer:
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         cv2.warpPerspective(self.aux_tex, Ht, half, dst=self.aux_half,
                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        cv2.resize(self.floor_half, (self.w, self.h), dst=self.floor_view, interpolation=cv2.INTER_LINEAR)
+        img = self.frame                 # the floor, then the tapes over it
+        cv2.resize(self.floor_half, (self.w, self.h), dst=img, interpolation=cv2.INTER_LINEAR)
         cv2.resize(self.aux_half, (self.w, self.h), dst=self.aux_view, interpolation=cv2.INTER_LINEAR)
         cv2.split(self.aux_view, [self.light, self.wear])
         # Cull: only chunks near the camera's field of view can appear.
@@ -224,9 +229,6 @@ class Renderer:
             ok = self.tape_on[a:b] & (depth_l > MIN_DEPTH_M) & (depth_r > MIN_DEPTH_M)
             self._fill_runs(self.mask, H, L, R, ok)
         # The tape's colour under the local light; then blend it over the floor by coverage x wear.
-        cv2.cvtColor(self.light, cv2.COLOR_GRAY2BGR, dst=self.light3)
-        img = self.frame
-        np.copyto(img, self.floor_view)
         self._blend(self.line_fill, self.mask, self.wear)
         for color, L0, R0, starts, centres in self.branch_tapes:
             d2 = (centres[:, 0] - vx) ** 2 + (centres[:, 1] - vy) ** 2

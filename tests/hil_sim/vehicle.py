@@ -42,8 +42,10 @@ class Vehicle:
         # vehicle's top speed. Differential drive closes the loop on the encoders instead.
         self._free = drive.max_speed_m_s if self.ackermann else plant.free_speed_m_s
         self.x, self.y, self.heading = pose
-        self.wheel = np.zeros(2)        # wheel rim speeds, m/s (Ackermann: both = drive wheel)
-        self.travel = np.zeros(2)       # wheel rotation as distance, m (what the encoders see)
+        # Plain floats, not numpy: step() runs every simulated millisecond, and numpy scalar access
+        # costs more than the arithmetic (same IEEE doubles, so the same results).
+        self.wheel = [0.0, 0.0]         # wheel rim speeds, m/s (Ackermann: both = drive wheel)
+        self.travel = [0.0, 0.0]        # wheel rotation as distance, m (what the encoders see)
         self.steer_deg = 0.0            # Ackermann: actual wheel angle, positive = left
         self.speed = 0.0                # ground speed of the reference point, m/s
         self.yaw_rate = 0.0
@@ -54,7 +56,7 @@ class Vehicle:
         self.rng = np.random.default_rng(seed)
         self._wl = self._wr = 0.0
         self._na = self._nb = 0.0
-        self._draws = np.zeros((0, 2))
+        self._draws: list[list[float]] = []
         self._ni = 0
 
     # ---- decoding the MCU outputs ------------------------------------------------------------------
@@ -95,7 +97,7 @@ class Vehicle:
         self.travel[1] += wr * dt
         # Slip noise: a slowly varying fraction of the wheel speed (first-order filtered white noise).
         if self._ni >= len(self._draws):
-            self._draws = self.rng.standard_normal((4096, 2)) * (p.slip_noise * 3.0)
+            self._draws = (self.rng.standard_normal((4096, 2)) * (p.slip_noise * 3.0)).tolist()
             self._ni = 0
         na, nb = self._draws[self._ni]
         self._ni += 1
