@@ -6,7 +6,8 @@ import re
 import struct
 from pathlib import Path
 
-from tests.hil_sim.mcu_runner import PLANT_IN, PLANT_OUT, PLANT_OUTPUTS, PLANT_STEP
+from tests.hil_sim.mcu_runner import (PLANT_IN, PLANT_OUT, PLANT_OUT_UART_TX, PLANT_OUT_UART_TX_AT,
+                                      PLANT_OUTPUTS, PLANT_STEP, HostMcu)
 from tests.hil_sim.qemu_runner import PLANT_IN_QEMU
 
 HEADER = Path(__file__).resolve().parents[1] / "mcu" / "board" / "plant.h"
@@ -50,3 +51,13 @@ def test_plant_out_offsets():
     assert field_at(rec, m["PLANT_OUT_A"], "h") == -700
     assert field_at(rec, m["PLANT_OUT_B"], "h") == 1500
     assert field_at(rec, m["PLANT_OUT_TIME_US"], "Q") == 0x1122334455667788
+
+
+def test_plant_out_uart_tx_total_sits_in_the_reserved_bytes():
+    m = macros()
+    assert m["PLANT_OUT_UART_TX"] == PLANT_OUT_UART_TX_AT
+    rec = bytearray(PLANT_OUT.pack(PLANT_OUTPUTS, 1, 0, 10, 20, 0, 5000))
+    assert rec[9:16] == bytes(7)                 # what PLANT_OUT skips: dir_flags' reserved tail
+    PLANT_OUT_UART_TX.pack_into(rec, PLANT_OUT_UART_TX_AT, 123456)
+    out = HostMcu._parse(bytes(rec))
+    assert (out.state, out.out_a, out.out_b, out.time_us, out.uart_tx_total) == (1, 10, 20, 5000, 123456)

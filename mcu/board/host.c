@@ -50,6 +50,7 @@ static struct {
     size_t rx_head;
     size_t rx_tail;
     uint64_t rx_total;    /* link bytes received since start */
+    uint64_t tx_total;    /* link bytes written to the UART since start */
     uint8_t tx[TX_QUEUE];
     size_t tx_len;
     uint64_t t0_ns;
@@ -124,6 +125,7 @@ static void tx_flush(void)
         }
         memmove(h.tx, h.tx + w, h.tx_len - (size_t)w);
         h.tx_len -= (size_t)w;
+        h.tx_total += (uint64_t)w;
     }
 }
 
@@ -326,6 +328,7 @@ static void send_plant_out(void)
     }
     uint8_t p[PLANT_OUT_LEN];
     plant_out_t rec = {.state = mc_state(), .faults = mc_faults(), .out_a = h.out_a, .out_b = h.out_b,
+                       .uart_tx_total = (uint32_t)h.tx_total,
                        .time_us = h.out_time_us};
     plant_out_pack(p, &rec);
     if (h.clock == MODE_LOCKSTEP) {
@@ -455,9 +458,9 @@ static void run_lockstep(void)
         if (target > h.virt_us) {
             h.virt_us = target;
         }
-        send_plant_out();
-        tx_flush();
+        tx_flush();                     /* first: PLANT_OUT's uart_tx_total counts these bytes */
         slcan_flush();
+        send_plant_out();
         if (stop_requested) {
             shutdown_and_exit(0);
         }

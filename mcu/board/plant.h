@@ -29,6 +29,7 @@
 #define PLANT_OUT_FAULTS    2u    /* u16 latched fault bits */
 #define PLANT_OUT_A         4u    /* i16 as TELEMETRY out_a */
 #define PLANT_OUT_B         6u    /* i16 as TELEMETRY out_b */
+#define PLANT_OUT_UART_TX   12u   /* u32: host build: bytes written to the UART so far (QEMU: 0) */
 #define PLANT_OUT_TIME_US   16u   /* u64: the MCU clock when the outputs were written */
 
 /* One PLANT_IN record, unpacked. */
@@ -48,6 +49,7 @@ typedef struct {
     uint16_t faults;
     int16_t out_a;
     int16_t out_b;
+    uint32_t uart_tx_total;
     uint64_t time_us;
 } plant_out_t;
 
@@ -77,6 +79,7 @@ static inline void plant_out_pack(uint8_t *p, const plant_out_t *r)
     proto_put_u16(&p[PLANT_OUT_FAULTS], r->faults);
     proto_put_u16(&p[PLANT_OUT_A], (uint16_t)r->out_a);
     proto_put_u16(&p[PLANT_OUT_B], (uint16_t)r->out_b);
+    proto_put_u32(&p[PLANT_OUT_UART_TX], r->uart_tx_total);
     proto_put_u32(&p[PLANT_OUT_TIME_US], (uint32_t)r->time_us);
     proto_put_u32(&p[PLANT_OUT_TIME_US + 4u], (uint32_t)(r->time_us >> 32));
 }

@@ -198,26 +198,45 @@ def find_crossing(course: Course, step: float = 0.02) -> tuple[int, int, float, 
     """(segment, earlier segment, x, y) where the centreline crosses or touches itself, else None.
 
     Two samples closer than the tape width but far apart along the course mean the tape overlaps
-    itself; a closed course's seam (end meeting start) is allowed.
+    itself; a closed course's seam (end meeting start) is allowed. Only samples in neighbouring
+    cells of a tape-width grid can be that close, so only those pairs are measured (every run loads
+    its course: all pairs of a 100 m course took a second); of several hits, the first sample's wins.
     """
     stride = max(1, int(round(step / SAMPLE_STEP_M)))
     xy, s, seg = course.xy[::stride], course.s[::stride], course.seg_index[::stride]
     w = course.line_width_m
     near_s = max(4 * w, 4 * step)
     total = s[-1]
-    for a in range(0, len(s), 256):
-        blk = xy[a:a + 256]
-        d2 = ((blk[:, None, :] - xy[None, :, :]) ** 2).sum(-1)
-        ds = np.abs(s[a:a + 256, None] - s[None, :])
-        if course.closed:
-            ds = np.minimum(ds, total - ds)
-        hit = (d2 < w * w) & (ds > near_s)
-        if hit.any():
-            i, j = np.argwhere(hit)[0]
-            i += a
-            later, earlier = (i, j) if s[i] > s[j] else (j, i)
-            return int(seg[later]), int(seg[earlier]), float(xy[later, 0]), float(xy[later, 1])
-    return None
+    i, j = _grid_pairs(xy, w)
+    d2 = ((xy[i] - xy[j]) ** 2).sum(-1)
+    ds = np.abs(s[i] - s[j])
+    if course.closed:
+        ds = np.minimum(ds, total - ds)
+    hit = np.flatnonzero((d2 < w * w) & (ds > near_s))
+    if not len(hit):
+        return None
+    k = hit[np.lexsort((j[hit], i[hit]))[0]]
+    i, j = int(i[k]), int(j[k])
+    later, earlier = (i, j) if s[i] > s[j] else (j, i)
+    return int(seg[later]), int(seg[earlier]), float(xy[later, 0]), float(xy[later, 1])
+
+
+def _grid_pairs(xy: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every ordered pair (i, j) of points in the same or adjacent cells of a `cell`-sized grid."""
+    c = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64) + 1
+    span = int(c[:, 1].max()) + 2
+    key = c[:, 0] * span + c[:, 1]
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    ii, jj = [], []
+    for off in (-span - 1, -span, -span + 1, -1, 0, 1, span - 1, span, span + 1):
+        lo = np.searchsorted(sorted_key, key + off, "left")
+        hi = np.searchsorted(sorted_key, key + off, "right")
+        n = hi - lo
+        ii.append(np.repeat(np.arange(len(xy)), n))
+        starts = np.repeat(lo - np.cumsum(n) + n, n)
+        jj.append(order[starts + np.arange(int(n.sum()))])
+    return np.concatenate(ii), np.concatenate(jj)
 
 
 # ---- loading and checking --------------------------------------------------------------------------

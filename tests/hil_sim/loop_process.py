@@ -16,6 +16,7 @@ from tests.hil_sim.link_proxy import link_keys
 
 LOOP_ATTACH_S = 60.0            # the vehicle program's start-up (imports OpenCV, numpy) on a busy machine
 LOOP_TICK_S = 20.0              # one tick of the vehicle program may take this long (wall) before we give up
+TICK_SLICE_S = 0.1              # ...checking that it still runs this often
 
 
 def _toml_value(v) -> str:
@@ -126,23 +127,19 @@ class LoopProcess:
         return self._blocked
 
     def _tick_done(self, seq: int) -> bool:
-        """Spin until the loop finished tick `seq` (True) or blocked inside it (False)."""
-        b = self.bridge
+        """Wait until the loop finished tick `seq` (True) or blocked inside it (False); the bridge
+        sleeps until the loop's store wakes it."""
         deadline = time.monotonic() + LOOP_TICK_S
-        n = 0
-        while b.tick_done_seq < seq:
-            if b.loop_blocked:
-                return False
-            n += 1
-            if n > 50:
-                time.sleep(0.0002)
-                if n % 500 == 0 and self.proc.poll() is not None:
-                    raise RuntimeError(f"the vehicle program exited ({self.proc.returncode}); "
-                                       f"log: {self.log_tail()}")
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"the vehicle program did not finish tick {seq} within "
-                                       f"{LOOP_TICK_S:g} s; log: {self.log_tail()}")
-        return True
+        while True:
+            done = self.bridge.wait_done_or_blocked(seq, TICK_SLICE_S)
+            if done is not None:
+                return done
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the vehicle program exited ({self.proc.returncode}); "
+                                   f"log: {self.log_tail()}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the vehicle program did not finish tick {seq} within "
+                                   f"{LOOP_TICK_S:g} s; log: {self.log_tail()}")
 
     def step(self, world, mcu_state: int) -> int:
         """Tick the loop when a frame arrives (or a frame period passed without one); returns its tx total."""

@@ -60,6 +60,8 @@ PRODUCTS = {
 
 PLANT_IN = struct.Struct("<B3xiiH2xQI4x")    # kind, enc_a, enc_b, battery_mv, time_us, link_rx_total
 PLANT_OUT = struct.Struct("<BBHhhB7xQ")      # kind, state, faults, out_a, out_b, dir_flags, time_us
+PLANT_OUT_UART_TX = struct.Struct("<I")      # ...and at offset 12 (host build): UART bytes written so far
+PLANT_OUT_UART_TX_AT = 12
 PLANT_STEP = 1
 PLANT_OUTPUTS = 2
 UNIX_PATH_MAX = 100
@@ -98,6 +100,7 @@ class PlantOut:
     out_a: int
     out_b: int
     time_us: int
+    uart_tx_total: int | None = None   # host build: bytes the MCU wrote to its UART (None: not known)
 
 
 class HostMcu(McuProcess):
@@ -230,4 +233,5 @@ class HostMcu(McuProcess):
         kind, state, faults, out_a, out_b, _flags, t = PLANT_OUT.unpack(rec)
         if kind != PLANT_OUTPUTS:
             raise McuError("bad PLANT_OUT record kind %d" % kind)
-        return PlantOut(state=state, faults=faults, out_a=out_a, out_b=out_b, time_us=t)
+        tx = PLANT_OUT_UART_TX.unpack_from(rec, PLANT_OUT_UART_TX_AT)[0]
+        return PlantOut(state=state, faults=faults, out_a=out_a, out_b=out_b, time_us=t, uart_tx_total=tx)

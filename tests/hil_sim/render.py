@@ -30,6 +30,16 @@ _HALF_FROM_FULL = np.array([[0.5, 0.0, -0.25], [0.0, 0.5, -0.25], [0.0, 0.0, 1.0
 _OPENCV_FROM_MODEL = np.array([[1.0, 0.0, -PIXEL_CENTRE], [0.0, 1.0, -PIXEL_CENTRE], [0.0, 0.0, 1.0]])
 
 
+SHADOW_SIGMAS = 7.0         # a shadow's exp(-r^2 / 2 sigma^2) * depth < 2^-26 beyond this many sigmas
+
+
+def _clip_(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """np.clip in place (a big float array)."""
+    np.maximum(a, lo, out=a)
+    np.minimum(a, hi, out=a)
+    return a
+
+
 class Renderer:
     """Renders frames of one course for one camera; `render()` returns its own preallocated buffer."""
 
@@ -98,20 +108,28 @@ class Renderer:
             stripe = np.sin(ys * (2 * math.pi / c.texture_scale_m))[:, None].astype(np.float32)
             pattern = np.repeat(stripe, cols, axis=1) + 0.5 * cv2.GaussianBlur(
                 rng.standard_normal((rows, cols)).astype(np.float32), (0, 0), 1.5)
-        shade = np.clip(SHADE_ONE * (1.0 + c.texture_contrast * pattern), 0, 255)
+        # In-place min/max where the arrays are big: the same values as np.clip, a fraction of its time
+        # (every run bakes its floor).
+        shade = SHADE_ONE * (1.0 + c.texture_contrast * pattern)
+        _clip_(shade, 0, 255)
         light = np.full((rows, cols), c.brightness, np.float32)
         light += (xs - x0)[None, :] * c.gradient_per_m[0] + (ys - y0)[:, None] * c.gradient_per_m[1]
         for sh in c.shadows:
-            d2 = (xs[None, :] - sh.x) ** 2 + (ys[:, None] - sh.y) ** 2
-            light *= 1.0 - sh.depth * np.exp(-d2 / (2 * (sh.radius_m / 2.0) ** 2))
-        light = np.clip(light * LIGHT_ONE, 1, 255)
+            # Beyond SHADOW_SIGMAS the factor rounds to exactly 1.0 in float32: only the window is dimmed.
+            sigma = sh.radius_m / 2.0
+            cs = slice(*np.searchsorted(xs, (sh.x - SHADOW_SIGMAS * sigma, sh.x + SHADOW_SIGMAS * sigma)))
+            rs = slice(*np.searchsorted(-ys, (-sh.y - SHADOW_SIGMAS * sigma, -sh.y + SHADOW_SIGMAS * sigma)))
+            d2 = (xs[None, cs] - sh.x) ** 2 + (ys[rs, None] - sh.y) ** 2
+            light[rs, cs] *= 1.0 - sh.depth * np.exp(-d2 / (2 * sigma ** 2))
+        light *= LIGHT_ONE
+        _clip_(light, 1, 255)
         wear = np.full((rows, cols), 255, np.float32)
         if c.wear > 0:
             worn = cv2.GaussianBlur(rng.standard_normal((rows, cols)).astype(np.float32), (0, 0), 0.8)
             cut = np.quantile(worn, 1.0 - c.wear)
             wear[worn > cut] = 40.0
         lit = (shade / SHADE_ONE * light / LIGHT_ONE)[:, :, None] * np.array(c.floor_bgr, np.float32)
-        self.floor_tex = np.clip(lit, 0, 255).astype(np.uint8)              # the lit floor, BGR
+        self.floor_tex = _clip_(lit, 0, 255).astype(np.uint8)               # the lit floor, BGR
         self.aux_tex = np.dstack([light, wear]).astype(np.uint8)            # light (for the tape), wear
         self.T_world_from_tex = np.array([[px, 0.0, x0], [0.0, -px, y1], [0.0, 0.0, 1.0]])
 

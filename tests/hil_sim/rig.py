@@ -172,12 +172,17 @@ def _drive_host(run: HilRun, realtime: bool, progress) -> str:
         out = mcu.step(0, 0, 0, battery, 0)
     run.state, run.faults, run.faults_seen = out.state, out.faults, out.faults
     reason = None
+    counted = not realtime and run.link != "can"     # PLANT_OUT counts the MCU's UART bytes
     while reason is None:
         world.step(out.out_a, out.out_b)
         t = world.t_us
+        if not (realtime or computer.blocked):
+            proxy.settle()           # the MCU's bytes so far readable before the computer looks
         tx = computer.step(world, run.state)
         blocked = computer.blocked
-        proxy.pump_to_mcu(t, tx)
+        if not realtime:
+            proxy.read_done()
+        proxy.pump_to_mcu(t, tx, exact=not (realtime or blocked))
         enc_a, enc_b = world.vehicle.encoders()
         if realtime:
             mcu.send_plant(enc_a, enc_b, battery)
@@ -188,7 +193,7 @@ def _drive_host(run: HilRun, realtime: bool, progress) -> str:
         else:
             out = mcu.step(t, enc_a, enc_b, battery, 0 if blocked else proxy.to_mcu)
         run.take(out, t)
-        proxy.pump_from_mcu(t)
+        proxy.pump_from_mcu(t, out.uart_tx_total if counted else None)
         if blocked:
             time.sleep(0.0005)       # the loop's boot exchanges run on wall-clock timeouts
         if progress is not None and t % 100_000 == 0:
