@@ -1,10 +1,11 @@
-"""`python -m tests.hil_sim {run|compare|bootloader} ...`: the host-side simulator's commands."""
+"""`python -m tests.hil_sim {run|compare|sweep|bootloader} ...`: the host-side simulator's commands."""
 import signal
 import sys
 
 COMMANDS = {
     "run": "tests.hil_sim.cli",
     "compare": "tests.hil_sim.cli",
+    "sweep": "tests.hil_sim.sweep",
     "bootloader": "tests.hil_sim.bootloader",
 }
 
@@ -22,7 +23,7 @@ def _on_sigterm(signum, frame) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in COMMANDS:
-        print("usage: python -m tests.hil_sim {run|compare|bootloader} [options]  (--help on each)",
+        print("usage: python -m tests.hil_sim {run|compare|sweep|bootloader} [options]  (--help on each)",
               file=sys.stderr)
         return 2
     module = __import__(COMMANDS[argv[0]], fromlist=["main"])

@@ -27,7 +27,7 @@ from tests.hil_sim.direct import CONTROLLERS, course_config
 from tests.hil_sim.faults import FaultSpecError, parse_faults
 from tests.hil_sim.record import RecordingError
 from tests.hil_sim.rig import UsageError, run_once
-from tests.hil_sim.summary import COMPARE_KEYS, Progress, compare_label, compare_table, summary
+from tests.hil_sim.summary import Progress, compare_label, compare_row, compare_table, summary
 
 DEFAULT_SPEED = 2.0
 BUILD = Path("build/sim")
@@ -82,7 +82,7 @@ def _compare_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load(args):
+def load_inputs(args):
     try:
         course = load_course(args.course)
         cfg = load_config(args.config, args.overlay)
@@ -107,7 +107,7 @@ def check_mission(cfg) -> None:
 def cmd_run(argv: list[str]) -> int:
     args = _run_parser().parse_args(argv)
     try:
-        course, cfg = _load(args)
+        course, cfg = load_inputs(args)
         faults = parse_faults(args.faults)
     except (UsageError, FaultSpecError) as exc:
         print(f"hil_sim run: {exc}", file=sys.stderr)
@@ -157,7 +157,7 @@ def cmd_run(argv: list[str]) -> int:
 def cmd_compare(argv: list[str]) -> int:
     args = _compare_parser().parse_args(argv)
     try:
-        course, cfg = _load(args)
+        course, cfg = load_inputs(args)
         names = [n.strip() for n in args.controllers.split(",") if n.strip()]
         for n in names:
             if n not in CONTROLLERS:
@@ -179,7 +179,7 @@ def cmd_compare(argv: list[str]) -> int:
             print(f"hil_sim compare: {exc}", file=sys.stderr)
             return 2
         prog.done()
-        rows.append({"controller": name, **{k: rep.get(k) for k in COMPARE_KEYS}})
+        rows.append(compare_row(name, rep))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     table = compare_table(rows, course.name, args.speed)

@@ -3,6 +3,8 @@ by cross-track error) over the error and the speed along the distance driven.
 
 Everything it draws comes from the course, the recorded series and the report (a mission's route,
 stops and stop errors, the `--faults` spec), so a plot can be redrawn from a saved report.
+The sweep plot (`write_sweep_plot`): per course, time over the floor and RMS error against speed,
+one line per controller (mean over the seeds, bars from the best to the worst seed).
 """
 from __future__ import annotations
 
@@ -195,3 +197,47 @@ def build_figure(course: Course, series: dict[str, np.ndarray], report: dict):
     ax.set_title(_title(report), fontsize=9)
     _distance_axes(bx, cx, series, report, faults)
     return fig
+
+
+def write_sweep_plot(path: str | Path, rows: list[dict]) -> None:
+    """A PNG of a sweep's rows (tests/hil_sim/sweep.py): a column per course; runs that did not
+    complete are drawn as crosses at their own values, failed runs not at all."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in rows if "error" not in r]
+    courses = list(dict.fromkeys(r["course"] for r in ok)) or ["(no runs)"]
+    fig = plt.figure(figsize=(4.2 * len(courses) + 1.0, 6.0), layout="constrained")
+    axes = np.array(fig.subplots(2, len(courses), squeeze=False))
+    panels = (("time_over_floor", 1.0, "time / floor"), ("rms_cte_m", 1000.0, "RMS CTE (mm)"))
+    for j, course in enumerate(courses):
+        here = [r for r in ok if r["course"] == course]
+        for i, (key, scale, label) in enumerate(panels):
+            ax = axes[i, j]
+            for name in dict.fromkeys(r["controller"] for r in here):
+                _sweep_line(ax, [r for r in here if r["controller"] == name], key, scale, name)
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+            if i == 0:
+                ax.set_title(course, fontsize=9)
+                ax.legend(fontsize=7)
+            else:
+                ax.set_xlabel("cruise speed (m/s)")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _sweep_line(ax, rows: list[dict], key: str, scale: float, name: str) -> None:
+    speeds = sorted({r["speed"] for r in rows})
+    mean, lo, hi = [], [], []
+    for v in speeds:
+        vals = [r[key] * scale for r in rows if r["speed"] == v and r.get(key) is not None]
+        mean.append(float(np.mean(vals)) if vals else np.nan)
+        lo.append(mean[-1] - min(vals) if vals else 0.0)
+        hi.append(max(vals) - mean[-1] if vals else 0.0)
+    line = ax.errorbar(speeds, mean, yerr=[lo, hi], marker="o", ms=4, capsize=3, label=name)
+    bad = [(r["speed"], r[key] * scale) for r in rows if not r["completed"] and r.get(key) is not None]
+    if bad:
+        ax.plot(*zip(*bad), "x", color=line[0].get_color(), ms=7)

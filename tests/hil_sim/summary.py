@@ -85,6 +85,11 @@ COMPARE_KEYS = ("completed", "distance_m", "off_line_pct", "time_s", "rms_cte_m"
                 "end_reason", "mode", "mcu", "floor_s", "time_over_floor")
 
 
+def compare_row(controller: str, rep: dict) -> dict:
+    """A run's row in the compare table (and the sweep's): the controller and COMPARE_KEYS."""
+    return {"controller": controller, **{k: rep.get(k) for k in COMPARE_KEYS}}
+
+
 def compare_table(rows: list[dict], course: str, speed: float) -> str:
     """The paper's table (distance, error %, time) plus our error figures, one row per controller."""
     floor = rows[0].get("floor_s") if rows else None
