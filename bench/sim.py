@@ -3,6 +3,8 @@
 - sim_speedup: virtual seconds per wall second of the full HIL run (vehicle program in its own
   process, MCU host build in lockstep) of ains at 2.0 m/s on the default 100 m course; also that
   run's RMS error, mean speed, line-lost events and time sliding (ains_hil_*).
+- sim_speedup_direct: the same for the in-process `direct` mode (Python MCU model), same course
+  and speed (the ains 2.0 m/s direct run of the error figures).
 - <controller>_rms_cte_mm_1ms / _max_cte_mm_1ms / _completed_1ms / _distance_m_1ms (and _2ms):
   direct mode (tests/hil_sim/direct.py, the Python MCU model), default course, 1.0 (2.0) m/s.
   Errors are over the distance covered: a run that left the course has completed = 0.
@@ -43,7 +45,11 @@ def measure() -> dict[str, float | int | str]:
     out["ains_hil_slide_s"] = hil["slide_s"]
     for suffix, speed in (("1ms", 1.0), ("2ms", 2.0)):
         for name in CONTROLLERS:
-            _figures(out, name, suffix, _run(course, cfg, name, speed, "direct"))
+            t0 = time.monotonic()
+            rep = _run(course, cfg, name, speed, "direct")
+            if (name, speed) == ("ains", 2.0):
+                out["sim_speedup_direct"] = round(rep["sim_time_s"] / (time.monotonic() - t0), 3)
+            _figures(out, name, suffix, rep)
     top = None
     for speed in TOP_SPEEDS:
         rep = _run(course, cfg, "ains", speed, "direct")
