@@ -62,7 +62,7 @@ class HilRun:
         return world.report(fields)
 
     def close(self) -> None:
-        """The computer, the proxy, then the MCU (each only if it was made)."""
+        """The computer, the proxy, then the MCU (each only if it was made), and the world's renderer."""
         try:
             if self.computer is not None:
                 self.computer.close()
@@ -71,4 +71,7 @@ class HilRun:
                 if self.proxy is not None:
                     self.proxy.close()
             finally:
-                self.mcu.stop()
+                try:
+                    self.mcu.stop()
+                finally:
+                    self.world.close()
