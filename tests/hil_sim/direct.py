@@ -290,19 +290,16 @@ def run_direct(course: Course, cfg: Config, controller: str, faults: Faults, see
     link = LinkModel(faults, np.random.default_rng(seed + 17))
     out_a, out_b = 0, 0
     reason = None
-    try:
-        while reason is None:
-            world.step(out_a, out_b)
-            sp = computer.step(world)
-            if sp is not None and link.delivered(world.t_s):
-                mcu.setpoint(*sp)
-            enc_a, enc_b = world.vehicle.encoders()
-            out_a, out_b = mcu.tick(enc_a, enc_b)
-            if progress is not None and world.t_us % 100_000 == 0:
-                progress(world)
-            reason = world.finished()
-    finally:
-        world.close()
+    while reason is None:
+        world.step(out_a, out_b)
+        sp = computer.step(world)
+        if sp is not None and link.delivered(world.t_s):
+            mcu.setpoint(*sp)
+        enc_a, enc_b = world.vehicle.encoders()
+        out_a, out_b = mcu.tick(enc_a, enc_b)
+        if progress is not None and world.t_us % 100_000 == 0:
+            progress(world)
+        reason = world.finished()
     world.recorder.end_reason = reason
     extra = {"mode": "direct", "controller": controller, "speed_m_s": cfg.loop.speed_m_s,
              "mcu": "python-model", "mcu_faults": mcu.faults, "mcu_state": mcu.state,

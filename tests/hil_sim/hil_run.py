@@ -62,7 +62,7 @@ class HilRun:
         return world.report(fields)
 
     def close(self) -> None:
-        """The computer, the proxy, then the MCU (each only if it was made), and the world's renderer."""
+        """The computer, the proxy, then the MCU (each only if it was made)."""
         try:
             if self.computer is not None:
                 self.computer.close()
@@ -71,7 +71,4 @@ class HilRun:
                 if self.proxy is not None:
                     self.proxy.close()
             finally:
-                try:
-                    self.mcu.stop()
-                finally:
-                    self.world.close()
+                self.mcu.stop()

@@ -43,9 +43,6 @@ def _clip_(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
 class Renderer:
     """Renders frames of one course for one camera; `render()` returns its own preallocated buffer."""
 
-    pure = True     # a frame depends only on render()'s arguments and the call order: the world may
-                    # render on its worker thread (tests/hil_sim/world.py)
-
     def __init__(self, course: Course, cam: CameraConfig, noise_sigma: float = 2.5, seed: int | None = None):
         self.course = course
         self.model = CameraModel(cam)

@@ -1,16 +1,11 @@
 """The simulated world in virtual time: course, vehicle, camera (frame rate, capture latency, faults)
 and the run's metrics. Both the direct loop (`direct.py`) and the full HIL run (`rig.py`) drive it
 with 1 ms physics steps and take camera frames from it when they are due.
-
-Frames are rendered on a worker thread (OpenCV releases the GIL): a frame exposed at t is rendered
-from the pose at t while the world steps on, and waited for only when it is delivered, a capture
-latency later. One worker, jobs in exposure order: the frames are the same as rendered inline.
 """
 from __future__ import annotations
 
 import math
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -48,9 +43,7 @@ class World:
         self.frame_period_us = int(round(1e6 / cfg.camera.fps))
         self.latency_us = int(round(latency_frames * self.frame_period_us))
         self.next_exposure_us = 0
-        # (deliver_us, capture_us, buffer index, the render job filling that buffer)
-        self.pending: deque[tuple[int, int, int, Future | None]] = deque()
-        self._render_pool: ThreadPoolExecutor | None = None
+        self.pending: deque[tuple[int, int, int]] = deque()   # (deliver_us, capture_us, buffer index)
         self.frames_rendered = 0
         if camera:
             self.renderer = Renderer(course, cfg.camera, seed=seed)
@@ -99,41 +92,23 @@ class World:
         t = t_cap * 1e-6
         if self.faults.frozen_at(t):
             return                       # a frozen camera delivers nothing new
+        v = self.vehicle
+        img = self.renderer.render(v.x, v.y, v.heading, exposure=self.faults.light_at(t),
+                                   black=self.faults.black_at(t))
         if len(self.pending) >= len(self.buffers) - 1:
             self.pending.popleft()       # nobody took it: the capture queue drops the oldest frame
         idx = self._next_buf
         self._next_buf = (idx + 1) % len(self.buffers)
-        v = self.vehicle
-        args = (idx, v.x, v.y, v.heading, self.faults.light_at(t), self.faults.black_at(t))
-        job = None
-        if getattr(self.renderer, "pure", False):
-            if self._render_pool is None:
-                self._render_pool = ThreadPoolExecutor(1, thread_name_prefix="sim-render")
-            job = self._render_pool.submit(self._render_into, *args)
-        else:
-            self._render_into(*args)     # a stand-in (RecordedCamera) reads the world's clock itself
-        self.pending.append((t_cap + self.latency_us, t_cap, idx, job))
-        self.frames_rendered += 1
-
-    def _render_into(self, idx: int, x: float, y: float, heading: float, exposure: float,
-                     black: bool) -> None:
-        img = self.renderer.render(x, y, heading, exposure=exposure, black=black)
         np.copyto(self.buffers[idx], img)
+        self.pending.append((t_cap + self.latency_us, t_cap, idx))
+        self.frames_rendered += 1
 
     def take_frame(self) -> tuple[np.ndarray, int] | None:
         """The oldest frame whose delivery time has come, with its exposure time in ns; else None."""
         if self.pending and self.pending[0][0] <= self.t_us:
-            _, t_cap, idx, job = self.pending.popleft()
-            if job is not None:
-                job.result()             # rendered meanwhile, normally; its errors are raised here
+            _, t_cap, idx = self.pending.popleft()
             return self.buffers[idx], t_cap * 1000
         return None
-
-    def close(self) -> None:
-        """Stop the render worker (safe to call twice; an unclosed world's worker ends with it)."""
-        if self._render_pool is not None:
-            self._render_pool.shutdown(wait=True, cancel_futures=True)
-            self._render_pool = None
 
     def next_frame_due_us(self) -> int | None:
         return self.pending[0][0] if self.pending else None
