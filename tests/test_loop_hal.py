@@ -197,6 +197,19 @@ def test_sim_camera_reads_the_bridge_and_checks_the_size():
             open_camera(cam_cfg(backend="sim", device=path, width=32, height=24))
 
 
+def test_a_closed_camera_waits_the_pacing_timeout_instead_of_spinning(monkeypatch):
+    """Camera pacing waits in wait_frame; a camera that is down (closed, to be reopened) returned at
+    once, so the loop ticked and sent SETPOINTs thousands of times a second (found by the soak)."""
+    path = f"/dev/shm/ains-test-cam-closed-{os.getpid()}"
+    with SimBridge.create(path, 64, 48):
+        cam = open_camera(cam_cfg(backend="sim", device=path))
+        cam.close()
+        slept: list[float] = []
+        monkeypatch.setattr("firmware.hal.camera.time.sleep", slept.append)
+        assert cam.wait_frame(50 * MS) is False
+        assert slept == [pytest.approx(0.05)]
+
+
 def test_unknown_camera_backend_is_named():
     cfg = cam_cfg()
     object.__setattr__(cfg, "backend", "usb3")

@@ -136,8 +136,11 @@ class Camera:
         self.events.push(EV_CAMERA_REOPENED, self.opens, now)
 
     def wait_frame(self, timeout_ns: int) -> bool:
-        """Block until a new frame is ready or timeout_ns passed (camera pacing); True if ready."""
+        """Block until a new frame is ready or timeout_ns passed (camera pacing); True if ready.
+        A closed camera (down, waiting to be reopened) waits the whole timeout: returning at once
+        made camera pacing spin, thousands of ticks and SETPOINTs a second (found by the soak)."""
         if not self.is_open:
+            time.sleep(timeout_ns * 1e-9)
             return False
         deadline = time.monotonic_ns() + timeout_ns
         while not self._ready():
