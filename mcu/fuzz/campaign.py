@@ -51,6 +51,8 @@ def c_campaign(seconds: int | None, runs: int | None, jobs: int) -> dict:
     for d in (work, artifacts):
         shutil.rmtree(d, ignore_errors=True)
         d.mkdir(parents=True)
+    for old in OUT.glob("fuzz-*.log"):          # an earlier -jobs run's: not this campaign's figures
+        old.unlink()
     for p in _inputs(CORPUS) + _inputs(REGRESSIONS):
         shutil.copy(p, work / ("reg-" + p.name if p.parent == REGRESSIONS else p.name))
     budget = ["-runs=%d" % runs] if runs else ["-max_total_time=%d" % seconds]
@@ -63,7 +65,8 @@ def c_campaign(seconds: int | None, runs: int | None, jobs: int) -> dict:
     with open(log, "w") as f:
         rc = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, cwd=OUT).returncode
     seconds_run = time.monotonic() - t0
-    logs = [log] + sorted(OUT.glob("fuzz-*.log"))
+    # -jobs: each job's own log holds its final stats, and the parent's log repeats them all
+    logs = sorted(OUT.glob("fuzz-*.log")) if jobs > 1 else [log]
     text = "\n".join(p.read_text(errors="replace") for p in logs)
     execs = sum(int(m) for m in re.findall(r"stat::number_of_executed_units:\s*(\d+)", text))
     cov = [(int(a), int(b)) for a, b in re.findall(r"\bcov: (\d+) ft: (\d+)", text)]
