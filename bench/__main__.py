@@ -3,6 +3,9 @@
 Each module `bench/<name>.py` has `measure() -> dict[str, float | int | str]`. Figures are merged
 into one JSON object; a module that cannot run on this machine reports why under `<name>_error`
 instead of a figure, so a missing figure is never silent.
+
+`python -m bench soak [--minutes N ...]` is the one command with options: the soak (bench/soak.py)
+runs for as long as it is told, so it is in ON_DEMAND: never part of a plain `python -m bench`.
 """
 import importlib
 import json
@@ -15,15 +18,21 @@ from pathlib import Path
 import bench
 
 OUT = Path("build/bench.json")
+ON_DEMAND = {"soak"}        # modules only `python -m bench NAME` runs
 
 
 def main() -> int:
     figures: dict[str, object] = {"bench_started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if sys.argv[1:2] == ["soak"]:
+        from bench.soak import main as soak
+        return soak(sys.argv[2:])
     only = set(sys.argv[1:])
     names = sorted(m.name for m in pkgutil.iter_modules(bench.__path__) if not m.name.startswith("_"))
     failed = 0
     for name in names:
         if only and name not in only:
+            continue
+        if name in ON_DEMAND and name not in only:
             continue
         print(f"bench: {name} ...", file=sys.stderr, flush=True)
         t0 = time.monotonic()
