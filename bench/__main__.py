@@ -19,6 +19,7 @@ import bench
 
 OUT = Path("build/bench.json")
 ON_DEMAND = {"soak"}        # modules only `python -m bench NAME` runs
+COMMANDS = {"alloc_probe"}  # commands other modules run (`python -m bench.alloc_probe`): no measure()
 
 
 def main() -> int:
@@ -27,7 +28,8 @@ def main() -> int:
         from bench.soak import main as soak
         return soak(sys.argv[2:])
     only = set(sys.argv[1:])
-    names = sorted(m.name for m in pkgutil.iter_modules(bench.__path__) if not m.name.startswith("_"))
+    names = sorted(m.name for m in pkgutil.iter_modules(bench.__path__)
+                   if not m.name.startswith("_") and m.name not in COMMANDS)
     failed = 0
     for name in names:
         if only and name not in only:
