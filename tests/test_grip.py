@@ -50,10 +50,10 @@ def drive(course, speed=TOP):
     return rep, world
 
 
-def test_the_vehicle_reaches_a_curve_at_its_grip_speed():
-    # 4 m of straight at the top speed, then an R 0.7 m arc: the entry must be at or below the
-    # speed the arc holds, so the braking happened on the straight.
-    radius = 0.7
+@pytest.mark.parametrize("radius", [0.5, 0.7, 1.0])
+def test_the_vehicle_reaches_a_curve_at_its_grip_speed(radius):
+    # 4 m of straight at the top speed, then an arc: the entry must be at or below the speed the
+    # arc holds, so the braking happened on the straight (the curve first seen at the view's far end).
     course = parse_course({"name": "brake", "line_width_m": 0.05, "line_color": "yellow",
                            "floor": {"texture": "plain"},
                            "segments": [{"straight": 4.0}, {"arc": {"radius": radius, "angle_deg": 90}},
@@ -71,4 +71,4 @@ def test_no_sliding_on_the_default_course_at_the_top_speed():
     assert rep["completed"], rep
     assert rep["slide_s"] == 0.0 and rep["max_lat_acc_m_s2"] < GRIP, rep
     assert rep["line_lost_events"] == 0 and rep["max_cte_m"] < 0.05, rep
-    assert rep["time_over_floor"] < 1.2, rep        # regression guard (measured 1.128: docs/controllers.md)
+    assert rep["time_over_floor"] < 1.2, rep        # regression guard (measured 1.131: docs/controllers.md)

@@ -16,6 +16,9 @@ What `grip` adds is the speed (`[control] grip_*`):
    tightest curve the track may have (`grip_unseen_radius_m`) starts at once, so the vehicle can always
    brake for a curve that comes into view: this, not the MCU's clamp, sets the speed on straights
    when the view is short (docs/controllers.md has the figures).
+   A curve coming into view is first seen by far points that straddle its start (too low a
+   curvature, starting too far): its start is remembered and moved nearer by the travel, its
+   curvature extrapolated while it still rises.
 3. The command: the plan's speed where it takes effect, `grip_delay_s` of travel after the exposure
    (capture latency, processing, the wheels' lag), at the speed a model
    of the MCU's ramp gives.
@@ -29,6 +32,7 @@ from firmware.controllers.speed_plan import SpeedPlan
 
 CURVE_SPAN_M = 0.20             # the near / far three-point curvatures use points this far apart at most
 MIN_SPAN_M = 0.08               # ... and at least this (closer points give too noisy a curvature)
+CURVE_ONSET_1PM = 0.3           # a far curvature above this is a curve coming into view (noise: ~0.1)
 
 
 def menger(xs, ys, i: int, j: int, k: int) -> float:
@@ -64,8 +68,8 @@ def fit_curvature(xs, ys, rs, m: int) -> float:
 
 class GripController(AinsController):
     __slots__ = ("plan", "_xs", "_ys", "_rs", "_top", "_lat", "_unseen", "_decel", "_acc", "_dec",
-                 "_delay_s", "_fwd", "_v_est", "_t_prev", "fit_curvature", "near_curvature", "far_curvature",
-                 "view_m")
+                 "_delay_s", "_fwd", "_v_est", "_t_prev", "_k_max", "_k_prev", "_c_s", "_c_k",
+                 "fit_curvature", "near_curvature", "far_curvature", "view_m")
     name = "grip"
 
     def __init__(self, cfg) -> None:
@@ -79,6 +83,9 @@ class GripController(AinsController):
         self.plan = SpeedPlan(self._top)
         self._lat = c.grip_frac * c.grip_m_s2
         self._unseen = math.sqrt(self._lat * c.grip_unseen_radius_m)
+        self._k_max = 1.0 / c.grip_unseen_radius_m
+        self._k_prev = self._c_k = 0.0
+        self._c_s = -1.0
         self._decel = c.grip_decel_frac * d.decel_m_s2
         self._acc, self._dec = d.accel_m_s2, d.decel_m_s2
         self._delay_s = c.grip_delay_s
@@ -91,6 +98,8 @@ class GripController(AinsController):
         super().reset()
         self._v_est = 0.0
         self._t_prev = -1
+        self._k_prev = self._c_k = 0.0
+        self._c_s = -1.0
         self.fit_curvature = self.near_curvature = self.far_curvature = self.view_m = 0.0
 
     def _track_speed(self, t_ns: int) -> float:
@@ -99,6 +108,8 @@ class GripController(AinsController):
             dt = (t_ns - self._t_prev) * 1e-9
             v, tgt = self._v_est, self.speed_m_s
             self._v_est = min(tgt, v + self._acc * dt) if tgt > v else max(tgt, v - self._dec * dt)
+            if self._c_s >= 0.0:
+                self._c_s -= v * dt                 # the remembered curve start comes nearer
         self._t_prev = t_ns
         return self._v_est
 
@@ -136,6 +147,22 @@ class GripController(AinsController):
                 j = c
         return menger(self._xs, self._ys, i, j, k), rs[i]
 
+    def _coming_curve(self, k_far: float, s_far: float) -> None:
+        """Remember where a curve coming into view starts and how tight it may be. While it comes in,
+        its start lies inside the far span, whose three points see part straight and part arc (less
+        than the arc's curvature), and the span's start stays at the same distance while the curve's
+        comes nearer; so hold the nearest start seen, moved by the travel, and while the curvature
+        still rises from frame to frame assume it rises once more (at most the tightest curve)."""
+        k, prev = abs(k_far), self._k_prev
+        self._k_prev = k
+        if self._c_s < 0.0 and k < CURVE_ONSET_1PM:
+            return
+        if k > prev:
+            k += k - prev
+        self._c_k = k if k < self._k_max else self._k_max
+        if self._c_s < 0.0 or s_far < self._c_s:
+            self._c_s = s_far
+
     def update(self, det, frame_bgr, t_ns: int) -> None:
         if not det.found:
             return
@@ -159,8 +186,18 @@ class GripController(AinsController):
         # (catching up after a late turn-in): the lateral acceleration is what the wheels are told.
         k_here = abs(k_near if s_near >= 0.0 else kappa)
         k_steer = abs(self.curvature_1pm)
-        plan.add(0.0, k_steer if k_steer > k_here else k_here, lat)
+        k_here = k_steer if k_steer > k_here else k_here
+        plan.add(0.0, k_here, lat)
+        if s_far >= 0.0:
+            self._coming_curve(k_far, s_far)
+        # The remembered curve start (< 0: none ahead, or the vehicle is in it). Its station ends the
+        # stretch the curve under the vehicle holds, so it asks at least that curve's speed.
+        c_s, c_k = self._c_s, self._c_k if self._c_k > k_here else k_here
+        if 0.0 <= c_s < rs[m // 2]:
+            plan.add(c_s, c_k, lat)
         plan.add(rs[m // 2], kappa, lat)
+        if c_s >= rs[m // 2]:
+            plan.add(c_s, c_k, lat)
         if s_far >= 0.0:
             plan.add(s_far, k_far, lat)
         plan.limit(rs[m - 1], self._unseen)          # the tightest curve may start just beyond the view
