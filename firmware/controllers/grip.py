@@ -17,8 +17,8 @@ What `grip` adds is the speed (`[control] grip_*`):
    brake for a curve that comes into view: this, not the MCU's clamp, sets the speed on straights
    when the view is short (docs/controllers.md has the figures).
    A curve coming into view is first seen by far points that straddle its start (too low a
-   curvature, starting too far): its start is remembered and moved nearer by the travel, its
-   curvature extrapolated while it still rises.
+   curvature, starting too far): its start is remembered and moved nearer by the travel; on the
+   first frame it is taken as the tightest curve, then its curvature is extrapolated while it rises.
 3. The command: the plan's speed where it takes effect, `grip_delay_s` of travel after the exposure
    (capture latency, processing, the wheels' lag), at the speed a model
    of the MCU's ramp gives.
@@ -151,13 +151,16 @@ class GripController(AinsController):
         """Remember where a curve coming into view starts and how tight it may be. While it comes in,
         its start lies inside the far span, whose three points see part straight and part arc (less
         than the arc's curvature), and the span's start stays at the same distance while the curve's
-        comes nearer; so hold the nearest start seen, moved by the travel, and while the curvature
-        still rises from frame to frame assume it rises once more (at most the tightest curve)."""
+        comes nearer; so hold the nearest start seen, moved by the travel. On the frame it appears it
+        may be any curve up to the tightest (the unseen bound, now inside the view); after that, while
+        its curvature still rises from frame to frame, assume it rises once more (at most the tightest)."""
         k, prev = abs(k_far), self._k_prev
         self._k_prev = k
         if self._c_s < 0.0 and k < CURVE_ONSET_1PM:
             return
-        if k > prev:
+        if self._c_s < 0.0:
+            k = self._k_max
+        elif k > prev:
             k += k - prev
         self._c_k = k if k < self._k_max else self._k_max
         if self._c_s < 0.0 or s_far < self._c_s:
