@@ -71,4 +71,4 @@ def test_no_sliding_on_the_default_course_at_the_top_speed():
     assert rep["completed"], rep
     assert rep["slide_s"] == 0.0 and rep["max_lat_acc_m_s2"] < GRIP, rep
     assert rep["line_lost_events"] == 0 and rep["max_cte_m"] < 0.05, rep
-    assert rep["time_over_floor"] < 1.2, rep        # regression guard (measured 1.131: docs/controllers.md)
+    assert rep["time_over_floor"] < 1.2, rep        # regression guard (measured 1.140: docs/controllers.md)
