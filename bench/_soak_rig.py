@@ -17,7 +17,6 @@ import signal
 import socket
 import sys
 import time
-import tty
 from collections import OrderedDict
 from pathlib import Path
 
@@ -30,8 +29,10 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from firmware.config import load_config  # noqa: E402
+from firmware.protocol import STATE_ARMED, STATE_STOPPING  # noqa: E402
 from firmware.protocol.frame import Decoder  # noqa: E402
-from tests.hil_sim.cli import MCU_ARMED, MCU_STOPPING, LinkProxy, LoopProcess  # noqa: E402
+from tests.hil_sim.link_proxy import LinkProxy  # noqa: E402
+from tests.hil_sim.loop_process import LoopProcess  # noqa: E402
 from tests.hil_sim.course import load_course  # noqa: E402
 from tests.hil_sim.direct import course_config  # noqa: E402
 from tests.hil_sim.mcu_runner import HostMcu, PlantOut, build  # noqa: E402
@@ -53,9 +54,10 @@ ZERO = PlantOut(state=0, faults=0, out_a=0, out_b=0, time_us=0)
 class TcpMcu(HostMcu):
     """The MCU host build with its UART on TCP (`--uart tcp:0`, banner `uart socket://...`)."""
 
-    def _spawn(self, args: list[str], **popen) -> None:
+    def _command(self) -> tuple[list[str], dict]:
+        args, popen = super()._command()
         args[args.index("--uart") + 1] = "tcp:0"
-        super()._spawn(args, **popen)
+        return args, popen
 
 
 def _tcp_connect(url: str) -> socket.socket:
@@ -80,25 +82,17 @@ class SoakProxy(LinkProxy):
     RECENT = 4096
 
     def __init__(self, mcu_url: str, workdir: Path, faults, seed: int) -> None:
-        import numpy as np
-        self.os, self.np, self.faults = os, np, faults      # LinkProxy's own __init__ opens two ptys
-        self.rng = np.random.default_rng(seed + 23)
-        self.delay_us = 0
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)
-        os.set_blocking(self.master, False)
-        self.path = workdir / "computer_uart"
-        self.path.symlink_to(os.ttyname(self.slave))
-        self.mcu_sock = _tcp_connect(mcu_url)
-        self.mcu_fd = self.mcu_sock.fileno()
-        self.from_computer = self.to_mcu = self.dropped = self.corrupted = 0
-        self.queue: list[tuple[int, bytes]] = []
+        super().__init__(mcu_url, workdir, faults, seed)
         self.sent_dec, self.recv_dec = Decoder(), Decoder()
         self.recent: OrderedDict[tuple, None] = OrderedDict()
         self.frames_checked = 0
         self.sent_types: dict[int, int] = {}
         self.forged: list[tuple[float, int]] = []       # (monotonic s, frame type)
         self.dead = False
+
+    def _open_mcu(self, mcu_url: str, baud: int | None) -> int:
+        self.mcu_sock = _tcp_connect(mcu_url)
+        return self.mcu_sock.fileno()
 
     def _filter(self, data: bytes, t_s: float) -> bytes:
         for fr in self.sent_dec.feed(data):
@@ -117,7 +111,7 @@ class SoakProxy(LinkProxy):
         if not self.dead:
             return super().pump_to_mcu(t_us, expect_total)
         try:
-            while chunk := self.os.read(self.master, 65536):     # no MCU on the wire: lost
+            while chunk := os.read(self.master, 65536):     # no MCU on the wire: lost
                 self.dropped += len(chunk)
         except OSError:
             pass
@@ -253,7 +247,7 @@ class Soak:
         vehicle program reports a state that does not drive, is a wrong output (one count per
         episode). No state known (the GCS lost): only the MCU's own state is checked."""
         moving = out.out_a != 0 or out.out_b != 0
-        bad_mcu = moving and out.state not in (MCU_ARMED, MCU_STOPPING)
+        bad_mcu = moving and out.state not in (STATE_ARMED, STATE_STOPPING)
         if moving and (bad_mcu or (loop_state is not None and loop_state not in DRIVING)):
             if self._stop_since is None:
                 self._stop_since = now
@@ -336,7 +330,7 @@ class Soak:
                 proxy.pump_from_mcu(t)
             now = time.monotonic()
             state = self.gcs.vehicle_state(now)
-            driving = (state == "FOLLOWING" and out.state == MCU_ARMED
+            driving = (state == "FOLLOWING" and out.state == STATE_ARMED
                        and world.vehicle.speed > MOVING_M_S)
             if self.t0 is None:
                 if now >= next_slow:

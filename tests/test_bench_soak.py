@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.hil_sim.cli import loop_program_available
+from tests.hil_sim.rig import loop_program_available
 
 REPO = Path(__file__).resolve().parents[1]
 KINDS = ("link_cut", "corrupt", "freeze", "gcs_loss", "mcu_restart")

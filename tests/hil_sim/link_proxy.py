@@ -50,7 +50,7 @@ class LinkProxy:
         self.faults = faults
         self.rng = np.random.default_rng(seed + 23)
         self.delay_us = delay_us
-        self.mcu_fd = open_tty(mcu_path, baud)
+        self.mcu_fd = self._open_mcu(mcu_path, baud)
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         os.set_blocking(self.master, False)
@@ -67,6 +67,10 @@ class LinkProxy:
         self.dropped = 0
         self.corrupted = 0
         self.queue: list[tuple[int, bytes]] = []
+
+    def _open_mcu(self, mcu_path: str, baud: int | None) -> int:
+        """The MCU's side: a pty or serial port (a subclass may connect elsewhere)."""
+        return open_tty(mcu_path, baud)
 
     def _filter(self, data: bytes, t_s: float) -> bytes:
         f = self.faults
