@@ -28,6 +28,9 @@ from pathlib import Path
 from bench._soak_faults import KINDS
 from bench._soak_report import PROCS, slope_per_h, table, tick_timing, windows
 
+WARMUP_S = 60.0        # growth slopes leave out the first minute (caches, allocator pools filling)
+
+
 def figures(res: dict, window_s: float) -> tuple[dict, list[dict]]:
     """The `soak_*` keys and the per-window rows from a run's raw results."""
     from firmware.protocol import SETPOINT
@@ -68,6 +71,8 @@ def figures(res: dict, window_s: float) -> tuple[dict, list[dict]]:
         f["soak_jitter_p99_us_window_min"], f["soak_jitter_p99_us_window_max"] = min(win), max(win)
     for name in PROCS:
         s = [x for x in res["samples"] if x[1] == name]
+        settled = [x for x in s if x[0] >= t0 + WARMUP_S]
+        s = settled if len(settled) >= 2 else s     # the slope of a steady state, not the start-up
         suffix = "" if name == "loop" else f"_{name}"
         f[f"soak_rss_growth_kb_per_h{suffix}"] = round(slope_per_h([x[0] for x in s], [x[2] for x in s]), 1)
         f[f"soak_fd_growth_per_h{suffix}"] = round(slope_per_h([x[0] for x in s], [x[3] for x in s]), 2)
