@@ -10,6 +10,7 @@ import tracemalloc
 from pathlib import Path
 from typing import Callable, TypeVar
 
+import cv2
 import numpy as np
 
 from firmware.vision import LineDetector
@@ -99,3 +100,24 @@ def write_config(path: Path, frames: Path | str, port: str, camera: dict | None 
             lines.append(f"{k} = {v}")
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+class PacedCapture:
+    """A video file through a real OpenCV capture, paced like a 100 fps camera driver (a file
+    decodes at once): the stand-in for a V4L2 device in the v4l2 backend's tests. `raw`: OpenCV hands
+    over each frame's own bytes (`CAP_PROP_FORMAT = -1`), as V4L2 does with CAP_PROP_CONVERT_RGB 0."""
+
+    def __init__(self, path, raw: bool = False) -> None:
+        self.cap = cv2.VideoCapture(str(path))
+        if raw:
+            assert self.cap.set(cv2.CAP_PROP_FORMAT, -1)
+
+    def read(self, image=None):
+        time.sleep(0.01)
+        return self.cap.read(image)
+
+    def get(self, prop):
+        return self.cap.get(prop)
+
+    def release(self):
+        self.cap.release()

@@ -20,6 +20,7 @@ from firmware.hal.camera_bytes import RawFrameError, RawFrames
 from firmware.hal.camera_v4l2 import V4l2Camera
 from firmware.taps import FrameTap
 from firmware.vision import LineDetector
+from tests.support import PacedCapture
 from tests.synth_frames import line_frame
 
 CFG = load_config()
@@ -37,32 +38,13 @@ def _clip(path, frames) -> None:
     wr.release()
 
 
-class RawFile:
-    """An MJPEG file opened by OpenCV in raw mode, paced like a 100 fps driver."""
-
-    def __init__(self, path, raw: bool = True) -> None:
-        self.cap = cv2.VideoCapture(str(path))
-        if raw:
-            assert self.cap.set(cv2.CAP_PROP_FORMAT, -1)
-
-    def read(self, image=None):
-        time.sleep(0.01)
-        return self.cap.read(image)
-
-    def get(self, prop):
-        return self.cap.get(prop)
-
-    def release(self):
-        self.cap.release()
-
-
 def test_mjpeg_bytes_go_from_the_capture_thread_to_the_detector(tmp_path):
     scenes = [line_frame(offset=20.0 * (k - 3), seed=k).frame for k in range(7)]
     _clip(tmp_path / "clip.avi", scenes)
 
     class FileCamera(V4l2Camera):
         def _open_capture(self):
-            return RawFile(tmp_path / "clip.avi")
+            return PacedCapture(tmp_path / "clip.avi", raw=True)
 
     cam = FileCamera(cam_cfg(pixel_format="MJPG"), time.monotonic_ns)
     assert cam.encoding == "MJPG"
@@ -92,7 +74,7 @@ def test_a_driver_that_still_converts_is_named(tmp_path):
 
     class Converting(V4l2Camera):
         def _open_capture(self):
-            return RawFile(tmp_path / "clip.avi", raw=False)
+            return PacedCapture(tmp_path / "clip.avi")
 
     cam = Converting(cam_cfg(pixel_format="YUYV", width=64, height=48), time.monotonic_ns)
     with pytest.raises(CameraError, match="converted to BGR although CAP_PROP_CONVERT_RGB = 0"):

@@ -17,6 +17,7 @@ from firmware.config import load_config, replace
 from firmware.controllers import ControllerError, make_controller
 from firmware.hal.camera import CameraError, open_camera
 from firmware.hal.sim_shm import SimBridge, SimBridgeError
+from tests.support import PacedCapture
 from tests.synth_frames import line_frame
 
 MS = 1_000_000
@@ -321,24 +322,9 @@ def test_v4l2_capture_thread_triple_buffers_and_reports_a_dead_device(tmp_path):
         wr.write(np.full((48, 64, 3), 6 * i, np.uint8))
     wr.release()
 
-    class Paced:
-        """The file capture at 100 fps, as a driver delivers frames (a file decodes at once)."""
-        def __init__(self) -> None:
-            self.cap = cv2.VideoCapture(str(video))
-
-        def read(self, image=None):
-            time.sleep(0.01)
-            return self.cap.read(image)
-
-        def get(self, prop):
-            return self.cap.get(prop)
-
-        def release(self):
-            self.cap.release()
-
     class FileCamera(V4l2Camera):
         def _open_capture(self):
-            return Paced()
+            return PacedCapture(video)
 
     cam = FileCamera(cam_cfg(backend="v4l2", device="/dev/video0", pixel_format="BGR3"),  # converted
                      time.monotonic_ns)
