@@ -12,25 +12,20 @@ import threading
 import time
 import types
 
-import cv2
 import numpy as np
+
+from tests.synth_frames import i420_planes
 
 
 def i420_padded(bgr: np.ndarray, size: tuple[int, int], stride: int) -> np.ndarray:
     """`bgr` scaled to size (w, h) as YUV420 full range, rows padded to `stride` bytes."""
     w, h = size
-    small = cv2.resize(bgr, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
-    b, g, r = small[..., 0], small[..., 1], small[..., 2]
-    y = 0.299 * r + 0.587 * g + 0.114 * b
-    u = 128 + 0.564 * (b - y)
-    v = 128 + 0.713 * (r - y)
-    sub = lambda c: c.reshape(h // 2, 2, w // 2, 2).mean(axis=(1, 3))   # noqa: E731
-    q = lambda c: np.clip(np.round(c), 0, 255).astype(np.uint8)         # noqa: E731
+    y, u, v = i420_planes(bgr, size)
     out = np.full((h * 3 // 2, stride), 77, np.uint8)                   # padding: junk
-    out[:h, :w] = q(y)
+    out[:h, :w] = y
     chroma = out[h:].reshape(-1, stride // 2)
-    chroma[:h // 2, :w // 2] = q(sub(u))
-    chroma[h // 2:h, :w // 2] = q(sub(v))
+    chroma[:h // 2, :w // 2] = u
+    chroma[h // 2:h, :w // 2] = v
     return out
 
 

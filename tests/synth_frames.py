@@ -234,6 +234,20 @@ def tape_hsv(frames: Sequence[np.ndarray]) -> np.ndarray:
                            for f in frames])
 
 
+def i420_planes(frame: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`frame` (BGR) scaled to size (w, h) as YUV420 planes Y, U, V (uint8) in full-range BT.601,
+    JPEG's and the Pi ISP's sYCC: chroma the mean of each 2×2 block."""
+    w, h = size
+    small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
+    b, g, r = small[..., 0], small[..., 1], small[..., 2]
+    y = 0.299 * r + 0.587 * g + 0.114 * b
+    u = 128 + 0.564 * (b - y)
+    v = 128 + 0.713 * (r - y)
+    sub = lambda c: c.reshape(h // 2, 2, w // 2, 2).mean(axis=(1, 3))   # noqa: E731
+    q = lambda c: np.clip(np.round(c), 0, 255).astype(np.uint8)         # noqa: E731
+    return q(y), q(sub(u)), q(sub(v))
+
+
 def write_frames(tmp: Path, name: str, frames: Sequence[np.ndarray]) -> Path:
     """Write frames as tmp/name/000.png, 001.png, ...; return the new directory."""
     d = tmp / name

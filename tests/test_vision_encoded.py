@@ -18,7 +18,7 @@ import pytest
 from firmware.config import load_config
 from firmware.vision import LineDetector, VisionError
 from firmware.vision.sampler import reduced_scale
-from tests.synth_frames import line_frame
+from tests.synth_frames import i420_planes, line_frame
 from tests.test_vision_detect import SCENES
 
 CFG = load_config()
@@ -50,14 +50,8 @@ def yuyv(frame: np.ndarray) -> np.ndarray:
 def i420_full_range(frame: np.ndarray, scale: int) -> np.ndarray:
     """I420 (Y, U, V planes) in JPEG full range (BT.601), at 1/scale: what the ISP's lores gives."""
     h, w = frame.shape[0] // scale, frame.shape[1] // scale
-    small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
-    b, g, r = small[..., 0], small[..., 1], small[..., 2]
-    y = 0.299 * r + 0.587 * g + 0.114 * b
-    u = 128 + 0.564 * (b - y)
-    v = 128 + 0.713 * (r - y)
-    sub = lambda c: c.reshape(h // 2, 2, w // 2, 2).mean(axis=(1, 3))   # noqa: E731
-    planes = [y.ravel(), sub(u).ravel(), sub(v).ravel()]
-    return np.clip(np.round(np.concatenate(planes)), 0, 255).astype(np.uint8).reshape(-1, w)
+    planes = i420_planes(frame, (w, h))
+    return np.concatenate([p.ravel() for p in planes]).reshape(-1, w)
 
 
 def _same(ref, det, name: str, tol: float = TOL_PX) -> None:
