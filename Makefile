@@ -36,11 +36,12 @@ sim: $(STAMP)
 	$(MAKE) -C mcu host
 	$(PY) -m tests.hil_sim run --report build/sim/report.json --plot build/sim/run.png $(if $(CONSOLE),--console $(CONSOLE))
 
-# A fuzz campaign (docs/reliability.md): FUZZ_SECONDS of libFuzzer (or FUZZ_RUNS executions) from the
+# A fuzz campaign (docs/reliability.md): FUZZ_RUNS libFuzzer executions in FUZZ_JOBS processes (or,
+# with FUZZ_RUNS=0, FUZZ_SECONDS) from the
 # kept corpus, merged back into mcu/fuzz/corpus/, then the Python targets; figures in build/fuzz.json.
 FUZZ_SECONDS  ?= 2400
-FUZZ_RUNS     ?= 0
-FUZZ_JOBS     ?= 1
+FUZZ_RUNS     ?= 10000000
+FUZZ_JOBS     ?= 2
 FUZZ_EXAMPLES ?= 2000
 fuzz: $(STAMP)
 	$(MAKE) -C mcu fuzz

@@ -1,6 +1,6 @@
 """`make fuzz`: one fuzz campaign, C and Python, with its figures in build/fuzz.json.
 
-    python mcu/fuzz/campaign.py [--seconds S | --runs N] [--jobs J] [--examples N] [--c-only|--python-only]
+    python mcu/fuzz/campaign.py [--runs N | --runs 0 --seconds S] [--jobs J] [--examples N] [--c-only|--python-only]
 
 C: libFuzzer's `mcu/build/fuzz/fuzz_frames` (frame decoder + command handler under ASan/UBSan, built by
 `make -C mcu fuzz`) from the kept corpus (mcu/fuzz/corpus/ and mcu/fuzz/regressions/) in a scratch copy
@@ -55,7 +55,8 @@ def c_campaign(seconds: int | None, runs: int | None, jobs: int) -> dict:
         old.unlink()
     for p in _inputs(CORPUS) + _inputs(REGRESSIONS):
         shutil.copy(p, work / ("reg-" + p.name if p.parent == REGRESSIONS else p.name))
-    budget = ["-runs=%d" % runs] if runs else ["-max_total_time=%d" % seconds]
+    # --runs is the campaign's total: each of the `jobs` processes runs its share
+    budget = ["-runs=%d" % -(-runs // jobs)] if runs else ["-max_total_time=%d" % seconds]
     args = [str(FUZZER), *budget, "-timeout=10", "-rss_limit_mb=1024", "-print_final_stats=1",
             "-artifact_prefix=%s/" % artifacts, str(work)]
     if jobs > 1:                   # each job prints its own final stats into fuzz-N.log
@@ -122,9 +123,10 @@ def python_campaign(examples: int) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=int, default=2400, help="C budget in seconds (default 2400)")
-    ap.add_argument("--runs", type=int, default=0, help="C budget in executions instead (0: use --seconds)")
-    ap.add_argument("--jobs", type=int, default=1, help="parallel libFuzzer processes (default 1)")
+    ap.add_argument("--seconds", type=int, default=2400, help="C budget in seconds, with --runs 0")
+    ap.add_argument("--runs", type=int, default=10_000_000,
+                    help="C budget in executions, all jobs together (default 10 M; 0: use --seconds)")
+    ap.add_argument("--jobs", type=int, default=2, help="parallel libFuzzer processes (default 2)")
     ap.add_argument("--examples", type=int, default=2000, help="hypothesis examples per Python target")
     ap.add_argument("--c-only", action="store_true")
     ap.add_argument("--python-only", action="store_true")
