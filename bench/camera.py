@@ -36,6 +36,10 @@ SPECS = [dict(), dict(offset=-90, curvature=4e-4), dict(offset=120, angle_deg=-1
 SENSOR_NOISE = 2.5
 ROUNDS, PER_ROUND, WARMUP = 6, 100, 20
 PATHS = ("full", "reduced", "yuyv", "lores", "paper")
+# The JPEG decode alone (camera_decode_us_p50_*): in full, at 1/4, and the floor no scale goes
+# below (1/8, grey: the entropy decoding every scale does, with almost no IDCT or colour work).
+DECODES = {"full": cv2.IMREAD_COLOR, "reduced": cv2.IMREAD_REDUCED_COLOR_4,
+           "floor": cv2.IMREAD_REDUCED_GRAYSCALE_8}
 
 
 def camera_frames() -> list[np.ndarray]:
@@ -75,6 +79,7 @@ def _paths(cfg):
         "yuyv": (lambda b: send(fast.detect_encoded(b, "YUYV"), t()), yuyv),
         "lores": (lambda b: send(fast.detect_encoded(b, "YU12"), t()), lores),
         "paper": (lambda b: send(paper.detect_encoded(b, "MJPG"), t()), jpegs),
+        **{"decode_" + k: ((lambda b, f=f: cv2.imdecode(b, f)), jpegs) for k, f in DECODES.items()},
     }, jpegs
 
 
@@ -83,13 +88,14 @@ def measure() -> dict[str, float | int]:
     cv2.setNumThreads(1)
     try:
         paths, jpegs = _paths(load_config())
-        times: dict[str, list[int]] = {name: [] for name in PATHS}
-        for name in PATHS:
+        names = PATHS + tuple("decode_" + k for k in DECODES)
+        times: dict[str, list[int]] = {name: [] for name in names}
+        for name in names:
             fn, inputs = paths[name]
             for i in range(WARMUP):
                 fn(inputs[i % len(inputs)])
         for _ in range(ROUNDS):
-            for name in PATHS:
+            for name in names:
                 fn, inputs = paths[name]
                 for i in range(PER_ROUND):
                     b = inputs[i % len(inputs)]
@@ -103,6 +109,8 @@ def measure() -> dict[str, float | int]:
         us = np.array(times[name]) / 1e3
         out["camera_to_setpoint_us_p50_" + name] = round(float(np.percentile(us, 50)), 1)
         out["camera_to_setpoint_us_p99_" + name] = round(float(np.percentile(us, 99)), 1)
+    for k in DECODES:
+        out["camera_decode_us_p50_" + k] = round(float(np.median(times["decode_" + k])) / 1e3, 1)
     out["camera_reduced_speedup"] = round(out["camera_to_setpoint_us_p50_full"]
                                           / out["camera_to_setpoint_us_p50_reduced"], 2)
     out["camera_jpeg_bytes_mean"] = int(np.mean([j.size for j in jpegs]))

@@ -129,15 +129,15 @@ class FastPipeline:
         if len(ranges) == 2:   # red: the hue wraps round 0, two ranges OR-ed
             cv2.inRange(self._hsv, ranges[1][0], ranges[1][1], dst=self._mask2)
             cv2.bitwise_or(mask, self._mask2, dst=mask)
-        if not cv2.countNonZero(mask):
-            n = 0   # nothing of this colour: skip the labelling
-        else:
+        n = cv2.connectedComponentsWithAlgorithm(mask, 8, cv2.CV_32S, _CCL, labels)[0] \
+            if cv2.countNonZero(mask) else 0       # nothing of this colour: skip the labelling
+        if n > 2:   # several blobs: their areas and boxes (the table costs more than the labels)
             n, _, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
                 mask, 8, cv2.CV_32S, _CCL, labels)
-        k = 1 + int(stats[1:, _AREA].argmax()) if n > 1 else 0
+        k = 1 + int(stats[1:, _AREA].argmax()) if n > 2 else n - 1 if n else 0
         if k:
-            if n == 2:   # one component: the mask is k
-                self._fill_holes(mask, k, stats[k])
+            if n == 2:   # one component: the mask is k, its box the mask's
+                self._fill_holes(mask, k, cv2.boundingRect(mask))
             elif bands is not None and stats[k, _AREA] >= self._join_min:
                 self._joined_last = self._join(labels, stats, k)
             else:
