@@ -5,7 +5,8 @@ into one JSON object; a module that cannot run on this machine reports why under
 instead of a figure, so a missing figure is never silent.
 
 `python -m bench soak [--minutes N ...]` is the one command with options: the soak (bench/soak.py)
-runs for as long as it is told, so it is in ON_DEMAND: never part of a plain `python -m bench`.
+runs for as long as it is told, so it is in ON_DEMAND: never part of a plain `python -m bench`, which
+copies the last soak's figures from build/soak.json instead (as bench/fuzz.py copies `make fuzz`'s).
 """
 import importlib
 import json
@@ -18,8 +19,16 @@ from pathlib import Path
 import bench
 
 OUT = Path("build/bench.json")
+SOAK_JSON = Path("build/soak.json")
 ON_DEMAND = {"soak"}        # modules only `python -m bench NAME` runs
 COMMANDS = {"alloc_probe"}  # commands other modules run (`python -m bench.alloc_probe`): no measure()
+
+
+def last_soak_figures() -> dict[str, object]:
+    """The soak_* figures of the last `python -m bench soak` (build/soak.json), if there was one."""
+    if not SOAK_JSON.exists():
+        return {"soak_note": f"{SOAK_JSON} missing: run `python -m bench soak` (docs/reliability.md)"}
+    return {k: v for k, v in json.loads(SOAK_JSON.read_text()).items() if k.startswith("soak_")}
 
 
 def main() -> int:
@@ -50,6 +59,8 @@ def main() -> int:
         old = json.loads(OUT.read_text())
         old.update(figures)
         figures = old
+    elif not only:             # a full run keeps the last soak's figures, as bench/fuzz.py the fuzz's
+        figures.update(last_soak_figures())
     OUT.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n")
     width = max(len(k) for k in figures)
     for key in sorted(figures):
